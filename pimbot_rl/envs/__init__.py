@@ -1,0 +1,28 @@
+"""Batched multi-agent social-dilemma environments (TorchRL ``EnvBase``)."""
+
+from __future__ import annotations
+
+from pimbot_rl.envs import rules
+from pimbot_rl.envs.common import GameCore, SocialDilemmaEnv, StepOutput
+from pimbot_rl.envs.escape_room import EscapeRoomCore, EscapeRoomEnv
+from pimbot_rl.envs.ipd import IPDCore, IteratedPrisonersDilemmaEnv
+
+__all__ = [
+    "EscapeRoomCore",
+    "EscapeRoomEnv",
+    "GameCore",
+    "IPDCore",
+    "IteratedPrisonersDilemmaEnv",
+    "SocialDilemmaEnv",
+    "StepOutput",
+    "rules",
+]
+
+
+def __getattr__(name: str):
+    # The pybullet room is imported lazily so that the abstract envs never pay for pybullet.
+    if name in ("BulletEscapeRoomEnv", "BulletEscapeRoomCore"):
+        from pimbot_rl.envs import bullet_room
+
+        return getattr(bullet_room, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

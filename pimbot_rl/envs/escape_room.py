@@ -1,0 +1,177 @@
+"""Escape Room ER(N, M) — the social dilemma of LIO (Yang et al., NeurIPS 2020).
+
+=====================  ==========================================================
+Agents                 ``N >= 2`` in one group ``"agents"``
+Actions                ``("agents", "action")`` Categorical(3) ``[*B, N]``:
+                       0 = go to the lever, 1 = go to the start, 2 = go to the door
+Incentives (input)     ``("agents", "incentive")`` ``[*B, N, N]``, row i = what agent i
+                       gives every agent j this step (diagonal ignored, optional)
+Observation            ``("agents", "observation")`` ``[*B, N, 4N - 1]``:
+                       ``[onehot3(pos_i), onehot3(pos_j) j != i, total_given_i[j] j != i]``
+Reward                 ``("agents", "reward")`` ``[*B, N, 1]``, extrinsic only:
+                       +10 through an open door, 0 for staying, -1 for moving
+Door                   open iff at least M agents chose the lever on this step
+Episode end            terminated: the door was open and someone is at the door;
+                       truncated: ``max_steps`` (default 5) reached
+Extras                 ``("agents", "position")`` ``[*B, N]``,
+                       ``("agents", "total_given")`` ``[*B, N, N]``,
+                       ``("agents", "incentive_received" | "incentive_given")`` ``[*B, N, 1]``,
+                       ``door_open`` ``[*B, 1]``, ``step_count`` ``[*B, 1]``
+=====================  ==========================================================
+
+The rules themselves live in :mod:`pimbot_rl.envs.rules` (shared with the pybullet room).
+
+Version History:
+    * v0: first release, matches the LIO reference ``room_symmetric`` environment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torchrl.data import Categorical, Unbounded
+
+from pimbot_rl import keys
+from pimbot_rl.envs import rules
+from pimbot_rl.envs.common import GameCore, SocialDilemmaEnv, State, StepOutput, _check_int
+
+
+class EscapeRoomCore(GameCore):
+    """Pure-tensor dynamics of ER(N, M) (see the module docstring).
+
+    State: ``position`` ``[*B, N]`` int64, ``total_given`` ``[*B, N, N]`` float, ``t`` ``[*B]``.
+
+    Examples:
+        >>> import torch
+        >>> core = EscapeRoomCore(2, 1)
+        >>> s = core.initial_state(torch.Size([3]), torch.device("cpu"), None)
+        >>> s, out = core.step(s, torch.tensor([[0, 2]] * 3), torch.zeros(3, 2, 2))
+        >>> out.reward[0].tolist(), bool(out.terminated.all())
+        ([-1.0, 10.0], True)
+    """
+
+    n_actions = rules.N_POSITIONS
+    stay_action = rules.START
+
+    def __init__(self, n_agents: int, min_at_lever: int, max_steps: int = 5, randomize: bool = False):
+        rules.validate_escape_room(n_agents, min_at_lever)
+        self.n_agents = n_agents
+        self.min_at_lever = min_at_lever
+        self.max_steps = _check_int("max_steps", max_steps, 1)
+        self.randomize = bool(randomize)
+        self.obs_dim = rules.escape_room_obs_dim(n_agents)
+
+    def initial_state(self, batch_shape, device, generator) -> State:
+        shape = (*batch_shape, self.n_agents)
+        if self.randomize:
+            position = torch.randint(
+                0, rules.N_POSITIONS, shape, generator=generator, device=device
+            )
+        else:
+            position = torch.full(shape, rules.START, dtype=torch.int64, device=device)
+        return {
+            "position": position,
+            "total_given": torch.zeros((*shape, self.n_agents), device=device),
+            "t": torch.zeros(batch_shape, dtype=torch.int64, device=device),
+        }
+
+    def observe(self, state: State) -> torch.Tensor:
+        return rules.escape_room_observation(state["position"], state["total_given"])
+
+    def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor):
+        out = rules.escape_room_step(state["position"], action, self.min_at_lever)
+        new_state = {
+            "position": out.position,
+            "total_given": state["total_given"] + rules.off_diagonal(incentive),
+            "t": state["t"] + 1,
+        }
+        extras = self.extras_of(new_state, out.door_open)
+        return new_state, StepOutput(out.reward, out.terminated, extras)
+
+    @staticmethod
+    def extras_of(state: State, door_open: torch.Tensor) -> dict:
+        return {
+            keys.POSITION: state["position"].clone(),
+            keys.TOTAL_GIVEN: state["total_given"].clone(),
+            keys.DOOR_OPEN: door_open.unsqueeze(-1),
+        }
+
+    def extra_specs(self) -> dict:
+        n = self.n_agents
+        return {
+            keys.POSITION: Categorical(rules.N_POSITIONS, shape=(n,), dtype=torch.int64),
+            keys.TOTAL_GIVEN: Unbounded(shape=(n, n), dtype=torch.float32),
+            keys.DOOR_OPEN: Categorical(2, shape=(1,), dtype=torch.bool),
+        }
+
+    def initial_extras(self, state: State) -> dict:
+        door = torch.zeros(state["t"].shape, dtype=torch.bool, device=state["t"].device)
+        return self.extras_of(state, door)
+
+    @property
+    def optimum(self) -> float:
+        """Global optimum of the collective extrinsic return (SPEC §1)."""
+        return rules.escape_room_optimum(self.n_agents, self.min_at_lever)
+
+
+class EscapeRoomEnv(SocialDilemmaEnv):
+    """Batched Escape Room ER(N, M) as a TorchRL environment (SPEC §1).
+
+    Args:
+        n_agents: N, at least 2.
+        min_at_lever: M, with ``1 <= M < N``.
+        max_steps: episode limit T (default 5).
+        randomize: start every agent at a uniformly random position instead of the start
+            (drawn from the env's private generator, see :meth:`set_seed`).
+        batch_size: any batch shape, e.g. ``()``, ``(64,)`` or ``(10, 8)``; all rooms are
+            stepped together in pure torch.
+        device: torch device.
+
+    Keyword Args:
+        validate_inputs: check the shape, dtype and range of actions and incentives on every
+            step (default ``True``); a wrong action raises :class:`ValueError`, it is never
+            clipped.
+
+    Examples:
+        >>> import torch
+        >>> from pimbot_rl.envs import EscapeRoomEnv
+        >>> env = EscapeRoomEnv(2, 1, batch_size=(4,))
+        >>> td = env.reset()
+        >>> td["agents", "observation"].shape
+        torch.Size([4, 2, 7])
+        >>> td["agents", "action"] = torch.tensor([[0, 2]] * 4)
+        >>> td = env.step(td)
+        >>> td["next", "agents", "reward"][0].flatten().tolist(), td["next", "terminated"].all().item()
+        ([-1.0, 10.0], True)
+    """
+
+    core: EscapeRoomCore
+
+    def __init__(
+        self,
+        n_agents: int,
+        min_at_lever: int,
+        max_steps: int = 5,
+        randomize: bool = False,
+        batch_size: Sequence[int] | torch.Size | int = (),
+        device: torch.device | str = "cpu",
+        *,
+        validate_inputs: bool = True,
+    ) -> None:
+        core = EscapeRoomCore(n_agents, min_at_lever, max_steps, randomize)
+        super().__init__(core, batch_size=batch_size, device=device, validate_inputs=validate_inputs)
+        self.min_at_lever = min_at_lever
+        self.randomize = core.randomize
+
+    @property
+    def optimum(self) -> float:
+        """Global optimum of the collective extrinsic return of this room."""
+        return self.core.optimum
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(n_agents={self.n_agents}, min_at_lever={self.min_at_lever}, "
+            f"max_steps={self.max_steps}, randomize={self.randomize}, "
+            f"batch_size={tuple(self.batch_size)})"
+        )
