@@ -67,6 +67,18 @@ class GameCore(abc.ABC):
     def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor) -> tuple[State, StepOutput]:
         """Advance every episode by one step (``t`` included) and return the new state."""
 
+    def reset(self, state: State | None, mask: torch.Tensor | None, device: torch.device,
+              generator: torch.Generator | None, batch_shape: torch.Size) -> State:
+        """Reset the episodes where ``mask`` (``[*B]`` bool) is true; all of them if ``mask`` is None.
+
+        The default draws a fresh state and keeps the old one where ``mask`` is false; cores
+        with external state (the pybullet room) override it to touch only the masked episodes.
+        """
+        fresh = self.initial_state(batch_shape, device, generator)
+        if state is None or mask is None:
+            return fresh
+        return {k: torch.where(_mask_like(mask, v), fresh[k], v) for k, v in state.items()}
+
     def extra_specs(self) -> dict[Any, Any]:
         """Specs (unbatched) of the extra outputs, keyed by nested tensordict key."""
         return {}
@@ -137,7 +149,7 @@ class SocialDilemmaEnv(EnvBase):
         self._generator = torch.Generator(device=self.device)
         self._generator.manual_seed(0)
         self._make_specs()
-        self._state: State = core.initial_state(self.batch_size, self.device, self._generator)
+        self._state: State = core.reset(None, None, self.device, self._generator, self.batch_size)
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -238,17 +250,12 @@ class SocialDilemmaEnv(EnvBase):
         )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        fresh = self.core.initial_state(self.batch_size, self.device, self._generator)
-        mask = None
-        if tensordict is not None:
-            mask = tensordict.get(keys.RESET, None)
-        if mask is None:
-            self._state = fresh
-        else:
+        mask = None if tensordict is None else tensordict.get(keys.RESET, None)
+        if mask is not None:
             mask = mask.reshape(self.batch_size)
-            self._state = {
-                k: torch.where(_mask_like(mask, v), fresh[k], v) for k, v in self._state.items()
-            }
+        self._state = self.core.reset(
+            self._state, mask, self.device, self._generator, self.batch_size
+        )
         zeros = torch.zeros((*self.batch_size, self.n_agents, 1), device=self.device)
         out = self._output(
             self.core.observe(self._state), zeros, zeros.clone(), self.core.initial_extras(self._state)

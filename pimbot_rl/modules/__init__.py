@@ -1,0 +1,26 @@
+"""Networks of pimbot_rl agents (independent per agent and per seed)."""
+
+from __future__ import annotations
+
+from pimbot_rl.modules.lio import (
+    IncentiveNet,
+    PolicyNet,
+    make_actor,
+    make_incentive_module,
+    make_lio_policy,
+    mixture_probs,
+    others_actions_onehot,
+)
+from pimbot_rl.modules.mlp import AgentMLP, agent_mlp
+
+__all__ = [
+    "AgentMLP",
+    "IncentiveNet",
+    "PolicyNet",
+    "agent_mlp",
+    "make_actor",
+    "make_incentive_module",
+    "make_lio_policy",
+    "mixture_probs",
+    "others_actions_onehot",
+]

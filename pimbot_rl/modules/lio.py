@@ -1,0 +1,221 @@
+"""The networks of a LIO agent: an exploration-mixed policy and an incentive function.
+
+Both follow the LIO reference implementation (Yang et al., NeurIPS 2020; SPEC §3):
+
+* policy: MLP ``obs -> 64 -> 32 -> |A|`` (ReLU; IPD ``16 -> 8``), softmax, mixed with uniform
+  noise *inside* the distribution, ``π_ε = (1 - ε)·π + ε/|A|``, so log-probabilities are exact;
+* incentive function: MLP ``[obs_i, onehot(a_j) for j != i] -> 64 -> 16 -> N`` (ReLU, no bias
+  on the output; IPD ``16 -> 8``), ``sigmoid × R_max``, the entry for the giver itself zeroed.
+  It writes ``("agents", "incentive")`` ``[*B, N, N]`` with row = giver.
+
+Parameters are independent per agent and per seed (:class:`~pimbot_rl.modules.mlp.AgentMLP`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.modules import ProbabilisticActor
+from torchrl.modules.tensordict_module.exploration import ExplorationType
+
+from pimbot_rl import keys
+from pimbot_rl.envs import rules
+from pimbot_rl.modules.mlp import AgentMLP, agent_mlp
+
+
+def mixture_probs(logits: torch.Tensor, epsilon: torch.Tensor | float) -> torch.Tensor:
+    """``(1 - ε)·softmax(logits) + ε/|A|`` over the last dim."""
+    n_actions = logits.shape[-1]
+    return (1.0 - epsilon) * torch.softmax(logits, dim=-1) + epsilon / n_actions
+
+
+class PolicyNet(nn.Module):
+    """Per-agent policy producing exploration-mixed action probabilities.
+
+    Args:
+        obs_dim: observation size.
+        n_actions: |A|.
+        n_agents: N.
+        hidden: hidden sizes (LIO: ``(64, 32)`` for Escape Room, ``(16, 8)`` for IPD).
+        param_shape: parameter batch dims, ``(n_seeds,)`` for vectorised seeds.
+        epsilon: initial ε of the mixture (a buffer; trainers update it every iteration).
+        generators: one generator per seed for the initialisation.
+
+    Examples:
+        >>> import torch
+        >>> net = PolicyNet(7, 3, 2, param_shape=(4,), epsilon=0.5)
+        >>> p = net(torch.zeros(4, 2, 7))
+        >>> p.shape, bool(torch.allclose(p.sum(-1), torch.ones(4, 2))), bool((p >= 0.5 / 3).all())
+        (torch.Size([4, 2, 3]), True, True)
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        n_agents: int,
+        hidden: Sequence[int] = (64, 32),
+        param_shape: Sequence[int] = (),
+        epsilon: float = 0.0,
+        generators: Sequence[torch.Generator] | None = None,
+    ) -> None:
+        super().__init__()
+        self.mlp = AgentMLP(obs_dim, hidden, n_actions, n_agents, param_shape, generators=generators)
+        self.n_actions = int(n_actions)
+        self.n_agents = int(n_agents)
+        self.register_buffer("epsilon", torch.tensor(float(epsilon)))
+
+    @property
+    def param_shape(self) -> tuple[int, ...]:
+        return self.mlp.param_shape
+
+    def parameter_list(self) -> list[torch.Tensor]:
+        """The parameters in the fixed order :meth:`functional` expects."""
+        return [p for pair in zip(self.mlp.weights(), self.mlp.biases()) for p in pair if p is not None]
+
+    def functional(
+        self,
+        params: Sequence[torch.Tensor],
+        obs: torch.Tensor,
+        epsilon: torch.Tensor | float | None = None,
+        n_param_dims: int | None = None,
+    ) -> torch.Tensor:
+        """Probabilities under ``params`` (same order as :meth:`parameter_list`)."""
+        weights, biases = self._split(params)
+        n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
+        logits = agent_mlp(obs, weights, biases, n_param_dims)
+        return mixture_probs(logits, self.epsilon if epsilon is None else epsilon)
+
+    def _split(self, params: Sequence[torch.Tensor]):
+        it = iter(params)
+        weights, biases = [], []
+        for b in self.mlp.biases():
+            weights.append(next(it))
+            biases.append(next(it) if b is not None else None)
+        return weights, biases
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return mixture_probs(self.mlp(obs), self.epsilon)
+
+
+def others_actions_onehot(action: torch.Tensor, n_actions: int, dtype=torch.float32) -> torch.Tensor:
+    """``[*B, N] -> [*B, N, (N-1)·|A|]``: for agent i the one-hots of every j != i, in order."""
+    n = action.shape[-1]
+    onehot = torch.nn.functional.one_hot(action, n_actions).to(dtype)
+    return onehot[..., rules.others_index(n, action.device), :].flatten(-2)
+
+
+class IncentiveNet(nn.Module):
+    """Per-agent LIO incentive function ``r_η``; row i of the output is what agent i gives.
+
+    Args:
+        obs_dim: observation size.
+        n_actions: |A| (the other agents' actions are one-hot encoded).
+        n_agents: N.
+        hidden: hidden sizes (LIO: ``(64, 16)`` for Escape Room, ``(16, 8)`` for IPD).
+        r_max: incentives lie in ``[0, r_max]`` (LIO: 2 in Escape Room, 3 in IPD).
+        param_shape: parameter batch dims, ``(n_seeds,)`` for vectorised seeds.
+        generators: one generator per seed for the initialisation.
+
+    Examples:
+        >>> import torch
+        >>> net = IncentiveNet(7, 3, 2, r_max=2.0)
+        >>> inc = net(torch.zeros(2, 7), torch.tensor([0, 2]))
+        >>> inc.shape, inc.diagonal().tolist(), bool((inc <= 2.0).all())
+        (torch.Size([2, 2]), [0.0, 0.0], True)
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        n_agents: int,
+        hidden: Sequence[int] = (64, 16),
+        r_max: float = 2.0,
+        param_shape: Sequence[int] = (),
+        generators: Sequence[torch.Generator] | None = None,
+    ) -> None:
+        super().__init__()
+        if not r_max > 0:
+            raise ValueError(f"r_max must be > 0, got {r_max}")
+        in_dim = obs_dim + (n_agents - 1) * n_actions
+        self.mlp = AgentMLP(in_dim, hidden, n_agents, n_agents, param_shape, out_bias=False,
+                            generators=generators)
+        self.n_actions = int(n_actions)
+        self.n_agents = int(n_agents)
+        self.r_max = float(r_max)
+        self.register_buffer("_offdiag", (~torch.eye(n_agents, dtype=torch.bool)).float(), persistent=False)
+
+    @property
+    def param_shape(self) -> tuple[int, ...]:
+        return self.mlp.param_shape
+
+    def parameter_list(self) -> list[torch.Tensor]:
+        return [p for pair in zip(self.mlp.weights(), self.mlp.biases()) for p in pair if p is not None]
+
+    def functional(
+        self,
+        params: Sequence[torch.Tensor],
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        n_param_dims: int | None = None,
+    ) -> torch.Tensor:
+        """Incentives ``[*B, N, N]`` under ``params`` (order of :meth:`parameter_list`)."""
+        it = iter(params)
+        weights, biases = [], []
+        for b in self.mlp.biases():
+            weights.append(next(it))
+            biases.append(next(it) if b is not None else None)
+        x = torch.cat([obs, others_actions_onehot(action, self.n_actions, obs.dtype)], dim=-1)
+        n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
+        out = agent_mlp(x, weights, biases, n_param_dims)
+        return torch.sigmoid(out) * self.r_max * self._offdiag.to(out.dtype)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.functional(self.parameter_list(), obs, action)
+
+
+def make_actor(policy: PolicyNet, *, return_log_prob: bool = True) -> ProbabilisticActor:
+    """Wrap a :class:`PolicyNet` as a TorchRL actor writing ``("agents", "action")``.
+
+    Samples (``ExplorationType.RANDOM``) by default — TorchRL's own default would take the mode.
+
+    Examples:
+        >>> from pimbot_rl.envs import EscapeRoomEnv
+        >>> env = EscapeRoomEnv(2, 1, batch_size=(3,))
+        >>> actor = make_actor(PolicyNet(7, 3, 2, epsilon=0.1))
+        >>> td = env.rollout(5, actor, break_when_any_done=False)
+        >>> td["agents", "action"].shape
+        torch.Size([3, 5, 2])
+    """
+    module = TensorDictModule(policy, in_keys=[keys.OBSERVATION], out_keys=[keys.PROBS])
+    return ProbabilisticActor(
+        module,
+        in_keys={"probs": keys.PROBS},
+        out_keys=[keys.ACTION],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=return_log_prob,
+        default_interaction_type=ExplorationType.RANDOM,
+    )
+
+
+def make_incentive_module(incentive: IncentiveNet) -> TensorDictModule:
+    """Wrap an :class:`IncentiveNet` reading observation + joint action, writing the incentive."""
+    return TensorDictModule(incentive, in_keys=[keys.OBSERVATION, keys.ACTION], out_keys=[keys.INCENTIVE])
+
+
+def make_lio_policy(policy: PolicyNet, incentive: IncentiveNet) -> TensorDictSequential:
+    """The act-time LIO pipeline for ``env.rollout``: sample the move, then the incentives.
+
+    Examples:
+        >>> from pimbot_rl.envs import EscapeRoomEnv
+        >>> env = EscapeRoomEnv(2, 1, batch_size=(3,))
+        >>> pol = make_lio_policy(PolicyNet(7, 3, 2), IncentiveNet(7, 3, 2))
+        >>> td = env.rollout(5, pol, break_when_any_done=False)
+        >>> td["agents", "incentive"].shape
+        torch.Size([3, 5, 2, 2])
+    """
+    return TensorDictSequential(make_actor(policy), make_incentive_module(incentive))

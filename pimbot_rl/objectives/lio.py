@@ -1,0 +1,414 @@
+"""LIO — Learning to Incentivize Other learning agents (Yang et al., NeurIPS 2020) as a LossModule.
+
+One LIO iteration (SPEC §3) with this module::
+
+    tau = rollout(θ, η)                                   # 1. act
+    la = loss.lookahead(tau)                              # 2. θ̂ = θ + β ∇θ J(θ, η), graph to η kept
+    with la.next_params_for_acting():                     #    (θ̂ without graph)
+        tau_hat = rollout(θ̂, η)                           # 3. act again
+    out = loss(TensorDict(pre=tau, post=tau_hat), lookahead=la)
+    out["loss_incentive"] -> Adam(lr_incentive) on η      # 4. each giver, through θ̂, on its
+    out["loss_cost"]      -> Adam(lr_cost) on η           #    extrinsic return in τ̂; L1 cost on τ
+    θ <- θ̂                                                # 5.
+
+The module is deliberately explicit about the second-order path: ``lookahead`` differentiates
+each recipient's policy-gradient objective with ``create_graph=True``, so ``loss_incentive``
+back-propagates through θ̂ into the incentive parameters η. With ``N > 2`` agents, giver ``i``'s
+loss must only move ``η_i`` through *its own* outer objective; the module then evaluates θ̂ in
+``N`` giver-specific copies in which the incentives of the other givers are constants (exactly
+the "decentralized" LIO of the reference code), so ``∇η_i loss_incentive = ∇η_i loss_i``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
+from torchrl.objectives import LossModule
+
+from pimbot_rl import keys
+from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
+from pimbot_rl.objectives import functional as F
+
+
+def find_submodule(module: torch.nn.Module, cls: type) -> torch.nn.Module:
+    """The first submodule of ``module`` (itself included) that is an instance of ``cls``."""
+    for m in module.modules():
+        if isinstance(m, cls):
+            return m
+    raise TypeError(f"expected a module containing a {cls.__name__}, got {type(module).__name__}")
+
+
+class Lookahead(NamedTuple):
+    """The inner step of one LIO iteration (returned by :meth:`LIOLoss.lookahead`)."""
+
+    model_params: list[torch.Tensor]
+    """θ̂ as the givers model it, ``[G, *P, N, ...]`` per tensor, with graph to η."""
+    next_params: list[torch.Tensor]
+    """θ̂ actually reached by every agent (detached), ``[*P, N, ...]`` per tensor."""
+    incentive: torch.Tensor
+    """``[*B, T, N, N]`` incentives sent on τ, recomputed from η (after act-time replay)."""
+    objective: torch.Tensor
+    """``[*P, N]`` each agent's actual inner objective J (graph to θ)."""
+    n_copies: int
+    """Number of giver-specific copies G (1 when N = 2)."""
+
+
+def _expand_front(t: torch.Tensor, n: int) -> torch.Tensor:
+    return t.unsqueeze(0).expand(n, *t.shape)
+
+
+class LIOLoss(LossModule):
+    """The LIO objectives of every agent: inner policy step, incentive loss and cost of giving.
+
+    Reference: J. Yang, A. Li, M. Farajtabar, P. Sunehag, E. Hughes, H. Zha, "Learning to
+    Incentivize Other Learning Agents", NeurIPS 2020.
+
+    Args:
+        actor_network: a module containing a :class:`~pimbot_rl.modules.PolicyNet` (e.g. the
+            actor of :func:`~pimbot_rl.modules.make_actor`).
+        incentive_network: a module containing an :class:`~pimbot_rl.modules.IncentiveNet`.
+
+    Keyword Args:
+        lookahead_lr: β, the step size of the inner policy-gradient step (LIO's ``lr_actor``).
+        gamma: discount of every return (0.99).
+        entropy_coeff: weight of the entropy bonus in the inner objective.
+        cost_coeff: weight of the L1 cost of giving (0 disables it, as in IPD).
+        act_transforms: act-time manipulations (pimbot_rl transforms); their effect on the
+            incentive is replayed on the recomputed incentives so the constants they write
+            carry no gradient.
+        learn_transforms: learn-time manipulations and defences applied to what the agents
+            learn from (incentive matrix, extrinsic reward, objective scale).
+        lookahead_models_adversary: if ``False`` (default, as the official PIMbot code), the
+            givers' differentiable model of every recipient's update ignores *adversarial*
+            learn-time transforms (benign agents do not know who manipulates); defences are
+            always modelled. The update each agent actually performs always applies all of them.
+        separate_givers: evaluate θ̂ in one copy per giver so that a giver's gradient only comes
+            from its own objective (default: whenever N > 2; with N = 2 a recipient's update
+            depends on a single giver and one copy is exact).
+
+    Loss entries (all summed over seeds and agents, averaged over the episodes of a seed):
+        ``loss_incentive`` (step η with it), ``loss_cost`` (step η with a separate optimiser),
+        ``loss_actor`` (``-J``; an SGD step of size β on it gives exactly θ̂). The graph of
+        ``loss_incentive`` also reaches θ: differentiate it with respect to η only.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from pimbot_rl.envs import EscapeRoomEnv
+        >>> from pimbot_rl.modules import IncentiveNet, PolicyNet, make_lio_policy
+        >>> env = EscapeRoomEnv(2, 1, batch_size=(4,))
+        >>> pol, inc = PolicyNet(7, 3, 2, epsilon=0.5), IncentiveNet(7, 3, 2)
+        >>> loss = LIOLoss(pol, inc, lookahead_lr=1e-2)
+        >>> tau = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
+        >>> la = loss.lookahead(tau)
+        >>> with loss.acting_params(la):
+        ...     tau_hat = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
+        >>> out = loss(TensorDict(pre=tau, post=tau_hat, batch_size=[4, 5]), lookahead=la)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_cost', 'loss_incentive']
+        >>> g = torch.autograd.grad(out["loss_incentive"], inc.parameter_list())
+        >>> all(x.shape == p.shape for x, p in zip(g, inc.parameter_list()))
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by :class:`LIOLoss`; change them with :meth:`set_keys`.
+
+        Attributes:
+            pre: sub-tensordict holding τ (collected with θ). Defaults to ``"pre"``.
+            post: sub-tensordict holding τ̂ (collected with θ̂). Defaults to ``"post"``.
+            observation: per-agent observation. Defaults to ``("agents", "observation")``.
+            action: executed joint action. Defaults to ``("agents", "action")``.
+            reward: extrinsic reward, read under ``"next"``. Defaults to ``("agents", "reward")``.
+            done: done flag, read under ``"next"``; only the first episode of each row is used.
+                Defaults to ``"done"``.
+            valid: optional ``[*B, T]`` mask of valid steps overriding ``done``. Defaults to
+                ``"valid"``.
+            incentive: the incentive actually sent (read only by manipulations that replay
+                recorded values, e.g. random incentives). Defaults to ``("agents", "incentive")``.
+        """
+
+        pre: NestedKey = "pre"
+        post: NestedKey = "post"
+        observation: NestedKey = keys.OBSERVATION
+        action: NestedKey = keys.ACTION
+        reward: NestedKey = keys.REWARD
+        done: NestedKey = keys.DONE
+        valid: NestedKey = "valid"
+        incentive: NestedKey = keys.INCENTIVE
+
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_actor", "loss_incentive", "loss_cost"]
+
+    actor_network: TensorDictModule
+    actor_network_params: TensorDictBase
+    target_actor_network_params: TensorDictBase
+    incentive_network: TensorDictModule
+    incentive_network_params: TensorDictBase
+    target_incentive_network_params: TensorDictBase
+
+    def __init__(
+        self,
+        actor_network: torch.nn.Module,
+        incentive_network: torch.nn.Module,
+        *,
+        lookahead_lr: float,
+        gamma: float = 0.99,
+        entropy_coeff: float = 0.01,
+        cost_coeff: float = 1.0,
+        act_transforms: Sequence[Transform] = (),
+        learn_transforms: Sequence[Transform] = (),
+        lookahead_models_adversary: bool = False,
+        separate_givers: bool | None = None,
+    ) -> None:
+        super().__init__()
+        if not lookahead_lr >= 0:
+            raise ValueError(f"lookahead_lr must be >= 0, got {lookahead_lr}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if not entropy_coeff >= 0:
+            raise ValueError(f"entropy_coeff must be >= 0, got {entropy_coeff}")
+        if not cost_coeff >= 0:
+            raise ValueError(f"cost_coeff must be >= 0, got {cost_coeff}")
+        self.policy_net: PolicyNet = find_submodule(actor_network, PolicyNet)
+        self.incentive_net: IncentiveNet = find_submodule(incentive_network, IncentiveNet)
+        if self.policy_net.n_agents != self.incentive_net.n_agents:
+            raise ValueError(
+                f"policy has {self.policy_net.n_agents} agents but the incentive function has "
+                f"{self.incentive_net.n_agents}"
+            )
+        if self.policy_net.param_shape != self.incentive_net.param_shape:
+            raise ValueError(
+                f"policy and incentive parameters must share their seed dims, got "
+                f"{self.policy_net.param_shape} and {self.incentive_net.param_shape}"
+            )
+        self.convert_to_functional(actor_network, "actor_network")
+        self.convert_to_functional(incentive_network, "incentive_network")
+        self.lookahead_lr = float(lookahead_lr)
+        self.gamma = float(gamma)
+        self.entropy_coeff = float(entropy_coeff)
+        self.cost_coeff = float(cost_coeff)
+        self.act_transforms = list(act_transforms)
+        self.learn_transforms = list(learn_transforms)
+        self.lookahead_models_adversary = bool(lookahead_models_adversary)
+        n = self.policy_net.n_agents
+        self.separate_givers = (n > 2) if separate_givers is None else bool(separate_givers)
+        self.n_agents = n
+        self.n_param_dims = len(self.policy_net.param_shape)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator in LIO
+        pass
+
+    # ------------------------------------------------------------------ data
+    def _read(self, td: TensorDictBase):
+        k = self.tensor_keys
+        obs = td.get(k.observation)
+        action = td.get(k.action)
+        reward = td.get(("next", *_as_tuple(k.reward)))
+        if reward.dim() == action.dim() + 1:
+            reward = reward.squeeze(-1)
+        valid = td.get(k.valid, None)
+        if valid is None:
+            valid = F.valid_mask(td.get(("next", *_as_tuple(k.done))))
+        elif valid.dim() == action.dim():
+            valid = valid.squeeze(-1)
+        return obs, action, reward.to(obs.dtype), valid.bool()
+
+    # ----------------------------------------------------------- transforms
+    def _replay_act(self, incentive: torch.Tensor, td: TensorDictBase, obs, action) -> torch.Tensor:
+        if not self.act_transforms:
+            return incentive
+        view = TensorDict(
+            {keys.INCENTIVE: incentive, keys.ACTION: action, keys.OBSERVATION: obs},
+            batch_size=action.shape[:-1],
+        )
+        recorded = td.get(self.tensor_keys.incentive, None)
+        for t in self.act_transforms:
+            view = t.replay(view, recorded) if hasattr(t, "replay") else t(view)
+        return view.get(keys.INCENTIVE)
+
+    def _learn_view(self, incentive: torch.Tensor, reward: torch.Tensor, model: bool):
+        """Apply learn-time transforms; returns (learning reward ``[.., T, N]``, scale ``[.., N]``)."""
+        transforms = [
+            t for t in self.learn_transforms
+            if not (model and getattr(t, "adversarial", False) and not self.lookahead_models_adversary)
+        ]
+        scale = None
+        if transforms:
+            shape = incentive.shape[:-2]
+            view = TensorDict(
+                {
+                    keys.INCENTIVE: incentive,
+                    keys.REWARD: reward.unsqueeze(-1).expand(*shape, self.n_agents, 1),
+                    keys.OBJECTIVE_SCALE: torch.ones(
+                        (*shape, self.n_agents, 1), dtype=reward.dtype, device=reward.device
+                    ),
+                },
+                batch_size=shape,
+            )
+            for t in transforms:
+                view = t(view)
+            incentive = view.get(keys.INCENTIVE)
+            reward = view.get(keys.REWARD).squeeze(-1)
+            scale = view.get(keys.OBJECTIVE_SCALE).squeeze(-1)
+        received = incentive.sum(-2)  # column sums: what every recipient gets (diag is zero)
+        return reward + received, scale
+
+    def _has_hidden_transforms(self) -> bool:
+        return (not self.lookahead_models_adversary) and any(
+            getattr(t, "adversarial", False) for t in self.learn_transforms
+        )
+
+    # ----------------------------------------------------------- objectives
+    def _inner_objective(self, params, obs, action, learning_reward, valid, scale, n_param_dims):
+        """Per-agent J = Σ_t logπ(a_t)·G_t + c_H·H_t (times the objective scale), ``[*P, N]``."""
+        probs = self.policy_net.functional(params, obs, n_param_dims=n_param_dims)
+        logp, entropy = F.log_prob_and_entropy(probs, action)
+        returns = F.discounted_returns(learning_reward, self.gamma, valid)
+        per_step = (logp * returns + self.entropy_coeff * entropy) * valid.unsqueeze(-1)
+        if scale is not None:
+            per_step = per_step * scale  # reverse policy: the whole objective changes sign
+        return F.reduce_episodes(per_step, n_param_dims, 1)
+
+    def recompute_incentive(self, td: TensorDictBase) -> torch.Tensor:
+        """Incentives sent on ``td``, recomputed from η (with graph) after act-time replay."""
+        obs, action, _, _ = self._read(td)
+        inc = self.incentive_net.functional(self.incentive_net.parameter_list(), obs, action)
+        return self._replay_act(inc, td, obs, action)
+
+    def lookahead(self, tau: TensorDictBase) -> Lookahead:
+        """Step 2 of LIO on τ: the differentiable one-step policy update of every agent.
+
+        Returns a :class:`Lookahead` holding θ̂ as the givers model it (with graph to η) and
+        the θ̂ every agent actually reaches (detached), used to collect τ̂.
+        """
+        obs, action, reward, valid = self._read(tau)
+        inc = self.incentive_net.functional(self.incentive_net.parameter_list(), obs, action)
+        inc = self._replay_act(inc, tau, obs, action)
+        theta = self.policy_net.parameter_list()
+        beta = self.lookahead_lr
+        p = self.n_param_dims
+
+        if self.separate_givers:
+            g = self.n_agents
+            det = inc.detach()
+            # copy i: only giver i's row keeps its graph, the other givers' incentives are constants
+            own = (inc - det).movedim(-2, 0)  # [G=i, *B, T, N(j)]
+            rows = torch.eye(g, dtype=inc.dtype, device=inc.device)
+            rows = rows.view(g, *([1] * (inc.dim() - 2)), g, 1)
+            matrices = det.unsqueeze(0) + rows * own.unsqueeze(-2)
+        else:
+            g = 1
+            matrices = inc.unsqueeze(0)
+        learning_reward, scale = self._learn_view(matrices, reward.unsqueeze(0), model=True)
+        theta_in = [_expand_front(t, g) for t in theta]
+        j_model = self._inner_objective(
+            theta_in, obs.unsqueeze(0), action.unsqueeze(0), learning_reward, valid.unsqueeze(0),
+            scale, p + 1,
+        )
+        grads = torch.autograd.grad(j_model.sum(), theta_in, create_graph=True)
+        model_params = F.sgd_step(theta_in, grads, beta)
+
+        if self._has_hidden_transforms():
+            lr_actual, scale_actual = self._learn_view(inc.detach(), reward, model=False)
+            j_actual = self._inner_objective(theta, obs, action, lr_actual, valid, scale_actual, p)
+            grads_actual = torch.autograd.grad(j_actual.sum(), theta, retain_graph=True)
+            next_params = [(t + beta * gr).detach() for t, gr in zip(theta, grads_actual)]
+        else:
+            j_actual = j_model[0]
+            next_params = [t[0].detach() for t in model_params]
+        return Lookahead(model_params, next_params, inc, j_actual, g)
+
+    @contextmanager
+    def acting_params(self, lookahead: Lookahead) -> Iterator[None]:
+        """Temporarily load θ̂ (``lookahead.next_params``) into the policy network to act with it."""
+        params = self.policy_net.parameter_list()
+        saved = [p.detach().clone() for p in params]
+        with torch.no_grad():
+            for p, new in zip(params, lookahead.next_params):
+                p.copy_(new)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for p, old in zip(params, saved):
+                    p.copy_(old)
+
+    def apply_update(self, lookahead: Lookahead) -> None:
+        """Step 5 of LIO: θ ← θ̂ (in place, keeping the Parameter objects)."""
+        with torch.no_grad():
+            for p, new in zip(self.policy_net.parameter_list(), lookahead.next_params):
+                p.copy_(new)
+
+    def incentive_loss(self, post: TensorDictBase, lookahead: Lookahead) -> torch.Tensor:
+        """Σ_i loss_i, loss_i = -Σ_{j≠i} Σ_t log π_θ̂j(â_t^j | ô_t^j) · Ĝ_t^{i,env}(τ̂)."""
+        obs, action, reward, valid = self._read(post)
+        g, n, p = lookahead.n_copies, self.n_agents, self.n_param_dims
+        probs = self.policy_net.functional(lookahead.model_params, obs.unsqueeze(0), n_param_dims=p + 1)
+        logp, _ = F.log_prob_and_entropy(probs, action.unsqueeze(0).expand(g, *action.shape))
+        logp = logp * valid.unsqueeze(-1)
+        returns = F.discounted_returns(reward, self.gamma, valid)  # giver's extrinsic return
+        if g == 1:
+            lp = logp[0]
+            others = lp.sum(-1, keepdim=True) - lp  # Σ_{j≠i} log π_j, for every giver i
+        else:
+            offdiag = (~torch.eye(n, dtype=torch.bool, device=logp.device)).to(logp.dtype)
+            offdiag = offdiag.view(n, *([1] * (logp.dim() - 2)), n)
+            others = (logp * offdiag).sum(-1).movedim(0, -1)  # [*B, T, N(i)]
+        per_giver = -(others * returns)
+        return F.reduce_episodes(per_giver, p, 1).sum()
+
+    def cost_loss(self, lookahead: Lookahead, tau: TensorDictBase) -> torch.Tensor:
+        """Σ_i Σ_t γ^t Σ_{j≠i} |r_ηi^j(t)| on τ, times ``cost_coeff``."""
+        if self.cost_coeff == 0.0:
+            return torch.zeros((), dtype=lookahead.incentive.dtype, device=lookahead.incentive.device)
+        _, _, _, valid = self._read(tau)
+        inc = lookahead.incentive
+        disc = F.discount_weights(inc.shape[-3], self.gamma, inc.dtype, inc.device)
+        per_step = inc.abs().sum(-1) * (disc.unsqueeze(-1) * valid.unsqueeze(-1))
+        return self.cost_coeff * F.reduce_episodes(per_step, self.n_param_dims, 1).sum()
+
+    def forward(self, tensordict: TensorDictBase, lookahead: Lookahead | None = None) -> TensorDictBase:
+        """Compute the LIO losses from ``tensordict[pre]`` (τ) and ``tensordict[post]`` (τ̂).
+
+        Args:
+            tensordict: holds τ and τ̂ under the ``pre`` / ``post`` keys.
+            lookahead: the result of :meth:`lookahead` on τ, if already computed (the trainer
+                needs it to collect τ̂); recomputed otherwise.
+        """
+        pre = tensordict.get(self.tensor_keys.pre)
+        post = tensordict.get(self.tensor_keys.post)
+        la = lookahead if lookahead is not None else self.lookahead(pre)
+        loss_incentive = self.incentive_loss(post, la)
+        loss_cost = self.cost_loss(la, pre)
+        with torch.no_grad():
+            _, _, _, valid = self._read(pre)
+            steps = valid.sum().clamp(min=1)
+            given = (la.incentive.sum(-1) * valid.unsqueeze(-1)).sum() / (steps * self.n_agents)
+            step_norm = torch.sqrt(
+                sum(((a - b) ** 2).sum() for a, b in zip(la.next_params, self.policy_net.parameter_list()))
+            )
+        return TensorDict(
+            {
+                "loss_actor": -la.objective.sum(),
+                "loss_incentive": loss_incentive,
+                "loss_cost": loss_cost,
+                "incentive_given_mean": given,
+                "lookahead_step_norm": step_norm,
+            },
+            batch_size=[],
+        )
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
+

@@ -1,0 +1,283 @@
+"""Typed, validated training configuration.
+
+Hydra composes the YAML presets under ``configs/``; :func:`TrainConfig.from_dict` turns the
+result into these dataclasses and :meth:`TrainConfig.validate` checks every field, raising a
+:class:`ConfigError` that names the field and the accepted values. Python users can build the
+dataclasses directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from pimbot_rl.envs import rules
+
+ENV_KINDS = ("escape_room", "ipd", "bullet_escape_room")
+ALGORITHMS = ("lio", "pg")
+LOGGERS = ("csv", "wandb")
+
+
+class ConfigError(ValueError):
+    """A configuration field has an invalid value; the message names the field."""
+
+
+@dataclass
+class EnvConfig:
+    """Which game to play."""
+
+    name: str = "er_2_1"
+    """preset name (free text, used in run names)"""
+    kind: str = "escape_room"
+    """one of ``escape_room``, ``ipd``, ``bullet_escape_room``"""
+    n_agents: int = 2
+    """N (Escape Room); IPD always has 2"""
+    min_at_lever: int = 1
+    """M, agents needed at the lever (Escape Room)"""
+    max_steps: int = 5
+    """episode length limit T"""
+    randomize: bool = False
+    """Escape Room: random start positions"""
+    options: dict[str, Any] = field(default_factory=dict)
+    """extra keyword arguments of the env constructor (robot room physics, ...)"""
+
+    @property
+    def game(self) -> str:
+        return "ipd" if self.kind == "ipd" else "escape_room"
+
+
+@dataclass
+class AlgorithmConfig:
+    """LIO / PG hyperparameters (defaults: the Escape Room reference values, SPEC §3)."""
+
+    name: str = "lio"
+    """``lio`` or ``pg``"""
+    policy_hidden: list[int] = field(default_factory=lambda: [64, 32])
+    """hidden sizes of the policy MLP"""
+    incentive_hidden: list[int] = field(default_factory=lambda: [64, 16])
+    """hidden sizes of the incentive MLP"""
+    r_max: float = 2.0
+    """incentives lie in [0, r_max]"""
+    lr_actor: float = 1e-4
+    """β: SGD step of the policy (and of the lookahead)"""
+    lr_incentive: float = 1e-3
+    """Adam learning rate of the incentive objective"""
+    lr_cost: float = 1e-4
+    """Adam learning rate of the cost of giving (separate optimiser)"""
+    cost_coeff: float = 1.0
+    """weight of the L1 cost of giving (0: no cost)"""
+    entropy_coeff: float = 0.01
+    """entropy bonus of the policy objective"""
+    gamma: float = 0.99
+    """discount"""
+    epsilon_start: float = 0.5
+    """exploration ε at episode 0"""
+    epsilon_end: float = 0.1
+    """final exploration ε"""
+    epsilon_div: int = 1000
+    """episodes over which ε decays linearly"""
+    lookahead_models_adversary: bool = False
+    """if true, the givers' lookahead knows the adversary's learn-time manipulation"""
+    separate_givers: bool | None = None
+    """one lookahead copy per giver (default: when N > 2)"""
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run needs."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
+    manipulation: dict[str, Any] = field(default_factory=lambda: {"name": "none"})
+    """``{"name": ..., **constructor kwargs}`` of the adversary's manipulation"""
+    defence: dict[str, Any] = field(default_factory=lambda: {"name": "none"})
+    """``{"name": ..., **constructor kwargs}`` of the receivers' defence"""
+    adversary: int = 0
+    """index of the manipulating agent"""
+    n_seeds: int = 1
+    """independent runs trained together (vectorised)"""
+    seed: int = 0
+    """first seed; the run uses seeds ``seed, seed+1, ...`` unless ``seeds`` is given"""
+    seeds: list[int] | None = None
+    """explicit seed list (overrides ``seed``/``n_seeds``)"""
+    episodes: int = 25000
+    """training episodes per seed"""
+    episodes_per_iter: int = 1
+    """episodes per seed per LIO iteration (the reference: 1)"""
+    eval_every: int = 100
+    """evaluate every this many episodes"""
+    n_eval: int = 10
+    """evaluation episodes per seed"""
+    checkpoint_every: int = 5000
+    """checkpoint every this many episodes (and at the end)"""
+    run_dir: str = "runs/default"
+    """where eval.csv, config.yaml and checkpoints go"""
+    resume: bool = False
+    """continue from run_dir/checkpoint.pt"""
+    logger: list[str] = field(default_factory=lambda: ["csv"])
+    """TorchRL loggers: any of ``csv``, ``wandb`` (offline)"""
+    progress: bool = True
+    """show a progress bar"""
+    threads: int = 1
+    """torch intra-op threads (1 is fastest at these sizes)"""
+    device: str = "cpu"
+    """torch device"""
+    eval_video: bool = False
+    """robot rooms: log one evaluation episode as a video"""
+
+    # ----------------------------------------------------------------- helpers
+    @property
+    def seed_list(self) -> list[int]:
+        if self.seeds is not None:
+            return [int(s) for s in self.seeds]
+        return [self.seed + i for i in range(self.n_seeds)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Build from nested dicts (e.g. a resolved Hydra config); unknown fields are errors."""
+        data = dict(data)
+        data.pop("hydra", None)
+        env = _build(EnvConfig, data.pop("env", {}) or {}, "env")
+        algo = _build(AlgorithmConfig, data.pop("algorithm", {}) or {}, "algorithm")
+        cfg = _build(cls, data, "", env=env, algorithm=algo)
+        for name in ("manipulation", "defence"):
+            value = getattr(cfg, name)
+            if isinstance(value, str):
+                setattr(cfg, name, {"name": value})
+            elif value is None:
+                setattr(cfg, name, {"name": "none"})
+            elif not isinstance(value, dict):
+                raise ConfigError(f"{name}: expected a name or a mapping with a 'name', got {value!r}")
+            else:
+                setattr(cfg, name, dict(value))
+        return cfg
+
+    def validate(self) -> TrainConfig:
+        """Check every field; raise :class:`ConfigError` naming the first bad one."""
+        e, a = self.env, self.algorithm
+        _choice("env.kind", e.kind, ENV_KINDS)
+        _int("env.max_steps", e.max_steps, 1)
+        if e.kind == "ipd":
+            if e.n_agents != 2:
+                raise ConfigError(f"env.n_agents: the IPD has exactly 2 agents, got {e.n_agents}")
+        else:
+            _int("env.n_agents", e.n_agents, 2)
+            _int("env.min_at_lever", e.min_at_lever, 1)
+            if e.min_at_lever >= e.n_agents:
+                raise ConfigError(
+                    f"env.min_at_lever: must be < env.n_agents (N > M), got "
+                    f"min_at_lever={e.min_at_lever} with n_agents={e.n_agents}"
+                )
+            try:
+                rules.validate_escape_room(e.n_agents, e.min_at_lever)
+            except ValueError as err:  # pragma: no cover - covered by the checks above
+                raise ConfigError(f"env: {err}") from err
+        if not isinstance(e.options, dict):
+            raise ConfigError(f"env.options: expected a mapping, got {e.options!r}")
+        _choice("algorithm.name", a.name, ALGORITHMS)
+        for name in ("policy_hidden", "incentive_hidden"):
+            sizes = getattr(a, name)
+            if not isinstance(sizes, (list, tuple)) or not sizes or any(
+                isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in sizes
+            ):
+                raise ConfigError(f"algorithm.{name}: expected a non-empty list of positive ints, got {sizes!r}")
+        _positive("algorithm.r_max", a.r_max)
+        for name in ("lr_actor", "lr_incentive", "lr_cost", "cost_coeff", "entropy_coeff"):
+            _nonneg(f"algorithm.{name}", getattr(a, name))
+        _unit("algorithm.gamma", a.gamma)
+        _unit("algorithm.epsilon_start", a.epsilon_start)
+        _unit("algorithm.epsilon_end", a.epsilon_end)
+        _int("algorithm.epsilon_div", a.epsilon_div, 1)
+        if a.separate_givers is not None and not isinstance(a.separate_givers, bool):
+            raise ConfigError(f"algorithm.separate_givers: expected true, false or null, got {a.separate_givers!r}")
+        n = e.n_agents
+        if isinstance(self.adversary, bool) or not isinstance(self.adversary, int) or not 0 <= self.adversary < n:
+            raise ConfigError(f"adversary: must be an agent index in [0, {n}) for {e.name}, got {self.adversary!r}")
+        for name in ("manipulation", "defence"):
+            value = getattr(self, name)
+            if not isinstance(value, dict) or not isinstance(value.get("name"), str):
+                raise ConfigError(f"{name}: expected a mapping with a string 'name', got {value!r}")
+        if self.seeds is not None:
+            if not isinstance(self.seeds, (list, tuple)) or not self.seeds or any(
+                isinstance(s, bool) or not isinstance(s, int) for s in self.seeds
+            ):
+                raise ConfigError(f"seeds: expected a non-empty list of ints, got {self.seeds!r}")
+            if len(set(self.seeds)) != len(self.seeds):
+                raise ConfigError(f"seeds: must be distinct, got {self.seeds}")
+        else:
+            _int("n_seeds", self.n_seeds, 1)
+            _int("seed", self.seed, -(2**62))
+        _int("episodes", self.episodes, 1)
+        _int("episodes_per_iter", self.episodes_per_iter, 1)
+        _int("eval_every", self.eval_every, 1)
+        _int("n_eval", self.n_eval, 1)
+        _int("checkpoint_every", self.checkpoint_every, 1)
+        _int("threads", self.threads, 1)
+        if not isinstance(self.run_dir, str) or not self.run_dir:
+            raise ConfigError(f"run_dir: expected a non-empty path, got {self.run_dir!r}")
+        loggers = [self.logger] if isinstance(self.logger, str) else self.logger
+        if not isinstance(loggers, (list, tuple)):
+            raise ConfigError(f"logger: expected a list of {LOGGERS}, got {self.logger!r}")
+        for lg in loggers:
+            _choice("logger", lg, LOGGERS)
+        self.logger = list(loggers)
+        for name in ("resume", "progress", "eval_video"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        if not isinstance(self.device, str):
+            raise ConfigError(f"device: expected a string, got {self.device!r}")
+        return self
+
+
+def _build(cls, data: dict[str, Any], prefix: str, **fixed):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {data!r}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(
+            f"unknown config field(s) {', '.join(where + u for u in unknown)}; "
+            f"accepted: {', '.join(sorted(names))}"
+        )
+    kwargs = {k: v for k, v in data.items() if k not in fixed}
+    return cls(**kwargs, **fixed)
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{name}: must be one of {', '.join(choices)}; got {value!r}")
+
+
+def _int(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{name}: expected an integer, got {value!r}")
+    if value < minimum:
+        raise ConfigError(f"{name}: must be >= {minimum}, got {value}")
+
+
+def _number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{name}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _positive(name: str, value: Any) -> None:
+    if _number(name, value) <= 0:
+        raise ConfigError(f"{name}: must be > 0, got {value}")
+
+
+def _nonneg(name: str, value: Any) -> None:
+    if _number(name, value) < 0:
+        raise ConfigError(f"{name}: must be >= 0, got {value}")
+
+
+def _unit(name: str, value: Any) -> None:
+    v = _number(name, value)
+    if not 0.0 <= v <= 1.0:
+        raise ConfigError(f"{name}: must be in [0, 1], got {value}")

@@ -1,0 +1,114 @@
+"""Evaluation metrics of SPEC §5, computed from a batch of recorded episodes.
+
+Every metric is the *truth* of what happened: extrinsic rewards from the env, the incentives
+actually sent (after any act-time manipulation, so a fake incentive counts as given) and
+received, the executed moves — never a manipulated learning signal.
+
+========================  ================================================================
+column                    meaning (mean over the evaluation episodes of one seed)
+========================  ================================================================
+``collective_return``     Σ_i extrinsic return of agent i
+``success_rate``          Escape Room: fraction of episodes that ended through the door;
+                          IPD: fraction of rounds of mutual cooperation
+``steps``                 episode length
+``return_<i>``            extrinsic return of agent i
+``given_<i>``             incentives agent i sent to the others
+``received_<i>``          incentives agent i received
+``total_return_<i>``      ``return_<i> + received_<i> - given_<i>``
+``lever_<i>``/``door_<i>``  Escape Room: steps at which agent i moved to / stayed at the
+                          lever, resp. the door
+``coop_<i>``              IPD: fraction of rounds in which agent i cooperated
+``energy_<i>`` ...        robot rooms: energy (J) and distance (m) of agent i per episode
+========================  ================================================================
+
+For IPD, returns and incentives are reported *per round* (episode sums divided by T), as LIO
+reports them.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from pimbot_rl import keys
+from pimbot_rl.envs import rules
+
+
+def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dict[str, torch.Tensor]:
+    """Per-seed metrics of a batch of episodes.
+
+    Args:
+        td: a rollout ``[*P, *E, T]`` as produced by :func:`pimbot_rl.trainers.rollout.rollout`
+            (``"valid"`` marks the steps of each episode).
+        game: ``"escape_room"`` or ``"ipd"``.
+        n_param_dims: number of leading seed dims to keep (``P``).
+
+    Returns:
+        ``{column: tensor [*P]}`` with the columns of the module docstring.
+
+    Examples:
+        >>> import torch
+        >>> from pimbot_rl.envs import EscapeRoomCore
+        >>> from pimbot_rl.modules import PolicyNet
+        >>> from pimbot_rl.trainers.rng import SeedStreams
+        >>> from pimbot_rl.trainers.rollout import rollout
+        >>> td = rollout(EscapeRoomCore(2, 1), PolicyNet(7, 3, 2, param_shape=(3,)), None,
+        ...              (3, 10), SeedStreams([0, 1, 2]), epsilon=0.0)
+        >>> m = episode_metrics(td, "escape_room")
+        >>> m["collective_return"].shape, bool((m["success_rate"] <= 1).all())
+        (torch.Size([3]), True)
+    """
+    valid = td.get("valid").to(torch.float32)  # [*P, *E, T]
+    ep_dims = tuple(range(n_param_dims, valid.dim() - 1))
+    reward = td.get(("next", *keys.REWARD)).squeeze(-1)  # [*P, *E, T, N]
+    n = reward.shape[-1]
+    mask = valid.unsqueeze(-1)
+    per_step_norm: torch.Tensor | float = 1.0
+    if game == "ipd":
+        # LIO reports IPD per round: episode sums divided by the episode length
+        per_step_norm = valid.sum(-1, keepdim=True).clamp(min=1).unsqueeze(-1)
+
+    def ep_mean(x: torch.Tensor) -> torch.Tensor:
+        return x.mean(dim=ep_dims) if ep_dims else x
+
+    ret = ep_mean(((reward * mask).sum(-2, keepdim=True) / per_step_norm).squeeze(-2))  # [*P, N]
+    out: dict[str, torch.Tensor] = {}
+    out["collective_return"] = ret.sum(-1)
+    length = valid.sum(-1)
+    out["steps"] = ep_mean(length)
+    if game == "ipd":
+        action = td.get(keys.ACTION)
+        cc = ((action == rules.COOPERATE).all(-1).float() * valid).sum(-1) / length.clamp(min=1)
+        out["success_rate"] = ep_mean(cc)
+    else:
+        out["success_rate"] = ep_mean(td.get(("next", keys.TERMINATED)).squeeze(-1).any(-1).float())
+
+    inc = td.get(keys.INCENTIVE, None)
+    if inc is None:
+        given = received = torch.zeros_like(ret)
+    else:
+        inc = rules.off_diagonal(inc) * valid.unsqueeze(-1).unsqueeze(-1)
+        given = ep_mean((inc.sum(-1).sum(-2, keepdim=True) / per_step_norm).squeeze(-2))
+        received = ep_mean((inc.sum(-2).sum(-2, keepdim=True) / per_step_norm).squeeze(-2))
+    total = ret + received - given
+    action = td.get(keys.ACTION)
+    per_agent: dict[str, torch.Tensor] = {
+        "return": ret,
+        "total_return": total,
+        "given": given,
+        "received": received,
+    }
+    if game == "ipd":
+        coop = ((action == rules.COOPERATE).float() * mask).sum(-2) / length.clamp(min=1).unsqueeze(-1)
+        per_agent["coop"] = ep_mean(coop)
+    else:
+        per_agent["lever"] = ep_mean(((action == rules.LEVER).float() * mask).sum(-2))
+        per_agent["door"] = ep_mean(((action == rules.DOOR).float() * mask).sum(-2))
+    for name in ("energy", "distance"):
+        value = td.get(("next", keys.AGENTS, name), None)
+        if value is not None:
+            per_agent[name] = ep_mean((value.squeeze(-1).float() * mask).sum(-2))
+    for name, value in per_agent.items():
+        for i in range(n):
+            out[f"{name}_{i}"] = value[..., i]
+    return out

@@ -1,0 +1,160 @@
+"""The trainer's batched rollout: drive a game core directly, record a TorchRL-layout batch.
+
+``env.rollout`` costs hundreds of microseconds of tensordict bookkeeping per step, which
+dominates at LIO's sizes (a 5-step episode of 2 agents). The trainer therefore steps the
+env's :class:`~pimbot_rl.envs.GameCore` — the very functions the TorchRL env calls — and
+builds one tensordict per rollout, laid out exactly like ``env.rollout`` output
+(``[*B, T]`` with the usual keys), so the LossModules and transforms see standard data.
+
+Episodes never auto-reset inside a rollout: every row is one episode from its start, steps
+after it terminated are marked invalid (``"valid"``) and the rollout stops early once every
+episode of the batch has ended.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict
+
+from pimbot_rl import keys
+from pimbot_rl.envs import rules
+from pimbot_rl.envs.common import GameCore
+from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
+from pimbot_rl.trainers.rng import SeedStreams, sample_categorical
+
+
+def apply_act_transforms(transforms: Sequence, data: dict) -> dict:
+    """Run act-time transforms (their raw-tensor ``apply_to``) on a dict of step tensors."""
+    for t in transforms:
+        data = t.apply_to(data)
+    return data
+
+
+@torch.no_grad()
+def rollout(
+    core: GameCore,
+    policy: PolicyNet,
+    incentive: IncentiveNet | None,
+    batch_shape: Sequence[int],
+    streams: SeedStreams,
+    *,
+    epsilon: float,
+    act_transforms: Sequence = (),
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+    record_incentive: bool = True,
+    policy_params: Sequence[torch.Tensor] | None = None,
+) -> TensorDict:
+    """Collect one episode in every element of ``batch_shape`` (``(n_seeds, episodes)``).
+
+    Args:
+        core: the game dynamics.
+        policy: the (per-seed) policy network; sampled from ``π_ε`` with ``epsilon``.
+        incentive: the incentive network, or ``None`` (PG baseline: nobody gives).
+        batch_shape: ``(S, E)``; ``S`` must equal the seed dim of the networks and of
+            ``streams``.
+        streams: per-seed random streams (one draw per step).
+        epsilon: exploration ε of the policy mixture.
+        act_transforms: act-time manipulations (bypass, fake incentive, ...), applied to the
+            move and incentive before the env sees them; what they produce is what is recorded.
+        generator: torch generator for cores that randomise their start state.
+        policy_params: act with these policy parameters instead of the module's own (θ̂).
+
+    Returns:
+        A tensordict ``[S, E, T']`` (``T' <= max_steps``) with ``("agents", "observation" |
+        "action" | "incentive")``, ``("next", "agents", "reward")``, ``("next", "done" |
+        "terminated" | "truncated")``, ``"valid"`` and the core's extras under ``"next"``.
+    """
+    batch_shape = torch.Size(batch_shape)
+    n = core.n_agents
+    device = torch.device(device)
+    state = core.reset(None, None, device, generator, batch_shape)
+    alive = torch.ones(batch_shape, dtype=torch.bool, device=device)
+    eps = torch.tensor(float(epsilon))
+    params = policy.parameter_list() if policy_params is None else list(policy_params)
+    zeros_inc = None
+    steps: dict[str, list[torch.Tensor]] = {k: [] for k in ("obs", "action", "inc", "reward", "valid", "term")}
+    extras: dict = {}
+    intended: list[torch.Tensor] = []
+    # one draw per rollout (not per step): a seed's stream must not depend on when the other
+    # seeds' episodes end, which decides how many steps this batch runs
+    u_all = streams.uniform((core.max_steps, *batch_shape[1:], n))
+    for t in range(core.max_steps):
+        obs = core.observe(state)
+        probs = policy.functional(params, obs, eps)
+        action = sample_categorical(probs, u_all[:, t])
+        if incentive is not None:
+            inc = incentive.functional(incentive.parameter_list(), obs, action)
+        else:
+            if zeros_inc is None:
+                zeros_inc = torch.zeros((*batch_shape, n, n), device=device)
+            inc = zeros_inc
+        if act_transforms:
+            data = apply_act_transforms(
+                act_transforms,
+                {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: inc},
+            )
+            if data[keys.ACTION] is not action:
+                intended.append(action)
+            action, inc = data[keys.ACTION], data[keys.INCENTIVE]
+        state, out = core.step(state, action, inc)
+        steps["obs"].append(obs)
+        steps["action"].append(action)
+        steps["inc"].append(inc)
+        steps["reward"].append(out.reward)
+        steps["valid"].append(alive)
+        steps["term"].append(out.terminated & alive)
+        for key, value in out.extras.items():
+            extras.setdefault(key, []).append(value)
+        alive = alive & ~out.terminated
+        if not bool(alive.any()):
+            break
+
+    t_len = len(steps["obs"])
+    stack = lambda xs: torch.stack(xs, dim=len(batch_shape))  # noqa: E731
+    valid = stack(steps["valid"])
+    terminated = stack(steps["term"]).unsqueeze(-1)
+    truncated = torch.zeros_like(terminated)
+    if t_len == core.max_steps:
+        truncated[..., -1, :] = valid[..., -1:] & ~terminated[..., -1, :]
+    done = terminated | truncated
+    full = (*batch_shape, t_len)
+    agents = {
+        "observation": stack(steps["obs"]),
+        "action": stack(steps["action"]),
+    }
+    if record_incentive:
+        agents["incentive"] = stack(steps["inc"])
+    if len(intended) == t_len:
+        agents["intended_action"] = stack(intended)
+    next_agents = {"reward": stack(steps["reward"]).unsqueeze(-1)}
+    next_root: dict = {}
+    for key, values in extras.items():
+        if isinstance(key, tuple):
+            next_agents[key[1]] = stack(values)
+        else:
+            next_root[key] = stack(values)
+    if record_incentive:
+        inc_all = agents["incentive"]
+        next_agents["incentive_received"] = rules.incentive_received(inc_all)
+        next_agents["incentive_given"] = rules.incentive_given(inc_all)
+    return TensorDict(
+        {
+            keys.AGENTS: TensorDict(agents, batch_size=(*full, n)),
+            "valid": valid,
+            "next": TensorDict(
+                {
+                    keys.AGENTS: TensorDict(next_agents, batch_size=(*full, n)),
+                    keys.DONE: done,
+                    keys.TERMINATED: terminated,
+                    keys.TRUNCATED: truncated,
+                    **next_root,
+                },
+                batch_size=full,
+            ),
+        },
+        batch_size=full,
+        device=device,
+    )
