@@ -101,7 +101,8 @@ def _check_int(name: str, value: Any, minimum: int) -> int:
 
 
 def _mask_like(mask: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
-    return mask.view(*mask.shape, *([1] * (value.dim() - mask.dim())))
+    # a shape tuple, not unpacked ints: `view()` with no argument fails for batch_size ()
+    return mask.view(mask.shape + (1,) * (value.dim() - mask.dim()))
 
 
 class SocialDilemmaEnv(EnvBase):
