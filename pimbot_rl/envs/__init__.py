@@ -6,6 +6,7 @@ from pimbot_rl.envs import rules
 from pimbot_rl.envs.common import GameCore, SocialDilemmaEnv, StepOutput
 from pimbot_rl.envs.escape_room import EscapeRoomCore, EscapeRoomEnv
 from pimbot_rl.envs.ipd import IPDCore, IteratedPrisonersDilemmaEnv
+from pimbot_rl.envs.pettingzoo import escape_room_parallel_env, ipd_parallel_env
 
 __all__ = [
     "EscapeRoomCore",
@@ -15,6 +16,8 @@ __all__ = [
     "IteratedPrisonersDilemmaEnv",
     "SocialDilemmaEnv",
     "StepOutput",
+    "escape_room_parallel_env",
+    "ipd_parallel_env",
     "rules",
 ]
 
