@@ -58,4 +58,8 @@ STEP_COUNT = "step_count"
 #: ``[*B, 1]`` int64 — Iterated Prisoner's Dilemma: memory-1 state (4 at reset).
 IPD_STATE = "ipd_state"
 
+#: entry of the raw-tensor dicts handed to learn-time transforms: how many leading "copy" dims
+#: (the LIO loss's per-giver lookahead copies) come before the data's own batch dims
+LEAD_DIMS = "_lead_dims"
+
 __all__ = [name for name in dir() if name.isupper()]

@@ -67,8 +67,14 @@ class GameCore(abc.ABC):
     def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor) -> tuple[State, StepOutput]:
         """Advance every episode by one step (``t`` included) and return the new state."""
 
-    def reset(self, state: State | None, mask: torch.Tensor | None, device: torch.device,
-              generator: torch.Generator | None, batch_shape: torch.Size) -> State:
+    def reset(
+        self,
+        state: State | None,
+        mask: torch.Tensor | None,
+        device: torch.device,
+        generator: torch.Generator | None,
+        batch_shape: torch.Size,
+    ) -> State:
         """Reset the episodes where ``mask`` (``[*B]`` bool) is true; all of them if ``mask`` is None.
 
         The default draws a fresh state and keeps the old one where ``mask`` is false; cores
@@ -169,9 +175,7 @@ class SocialDilemmaEnv(EnvBase):
                 agent_obs[key[1]] = spec
             else:
                 root_obs[key] = spec
-        self.full_observation_spec_unbatched = Composite(
-            agents=Composite(agent_obs, shape=(n,)), **root_obs
-        )
+        self.full_observation_spec_unbatched = Composite(agents=Composite(agent_obs, shape=(n,)), **root_obs)
         self.full_action_spec_unbatched = Composite(
             agents=Composite(
                 action=Categorical(core.n_actions, shape=(n,), dtype=torch.int64),
@@ -227,8 +231,9 @@ class SocialDilemmaEnv(EnvBase):
         return incentive.float()
 
     # ------------------------------------------------------------- env hooks
-    def _output(self, obs: torch.Tensor, received: torch.Tensor, given: torch.Tensor,
-                extras: dict[Any, torch.Tensor]) -> TensorDict:
+    def _output(
+        self, obs: torch.Tensor, received: torch.Tensor, given: torch.Tensor, extras: dict[Any, torch.Tensor]
+    ) -> TensorDict:
         agents = {
             "observation": obs,
             "incentive_received": received,
@@ -242,8 +247,9 @@ class SocialDilemmaEnv(EnvBase):
                 root[key] = value
         return TensorDict(
             {
-                keys.AGENTS: TensorDict(agents, batch_size=(*self.batch_size, self.n_agents),
-                                        device=self.device),
+                keys.AGENTS: TensorDict(
+                    agents, batch_size=(*self.batch_size, self.n_agents), device=self.device
+                ),
                 **root,
             },
             batch_size=self.batch_size,
@@ -254,9 +260,7 @@ class SocialDilemmaEnv(EnvBase):
         mask = None if tensordict is None else tensordict.get(keys.RESET, None)
         if mask is not None:
             mask = mask.reshape(self.batch_size)
-        self._state = self.core.reset(
-            self._state, mask, self.device, self._generator, self.batch_size
-        )
+        self._state = self.core.reset(self._state, mask, self.device, self._generator, self.batch_size)
         zeros = torch.zeros((*self.batch_size, self.n_agents, 1), device=self.device)
         out = self._output(
             self.core.observe(self._state), zeros, zeros.clone(), self.core.initial_extras(self._state)

@@ -65,9 +65,7 @@ class EscapeRoomCore(GameCore):
     def initial_state(self, batch_shape, device, generator) -> State:
         shape = (*batch_shape, self.n_agents)
         if self.randomize:
-            position = torch.randint(
-                0, rules.N_POSITIONS, shape, generator=generator, device=device
-            )
+            position = torch.randint(0, rules.N_POSITIONS, shape, generator=generator, device=device)
         else:
             position = torch.full(shape, rules.START, dtype=torch.int64, device=device)
         return {
@@ -91,9 +89,10 @@ class EscapeRoomCore(GameCore):
 
     @staticmethod
     def extras_of(state: State, door_open: torch.Tensor) -> dict:
+        # every step creates new state tensors, so the extras can alias them without copies
         return {
-            keys.POSITION: state["position"].clone(),
-            keys.TOTAL_GIVEN: state["total_given"].clone(),
+            keys.POSITION: state["position"],
+            keys.TOTAL_GIVEN: state["total_given"],
             keys.DOOR_OPEN: door_open.unsqueeze(-1),
         }
 

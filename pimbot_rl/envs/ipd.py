@@ -108,8 +108,9 @@ class IteratedPrisonersDilemmaEnv(SocialDilemmaEnv):
         *,
         validate_inputs: bool = True,
     ) -> None:
-        super().__init__(IPDCore(max_steps), batch_size=batch_size, device=device,
-                         validate_inputs=validate_inputs)
+        super().__init__(
+            IPDCore(max_steps), batch_size=batch_size, device=device, validate_inputs=validate_inputs
+        )
 
     @property
     def optimum(self) -> float:

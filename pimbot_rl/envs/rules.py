@@ -107,9 +107,7 @@ def escape_room_door_open(action: torch.Tensor, min_at_lever: int) -> torch.Tens
     return (action == LEVER).sum(-1) >= min_at_lever
 
 
-def escape_room_step(
-    position: torch.Tensor, action: torch.Tensor, min_at_lever: int
-) -> EscapeRoomOutcome:
+def escape_room_step(position: torch.Tensor, action: torch.Tensor, min_at_lever: int) -> EscapeRoomOutcome:
     """Apply one joint move of ER(N, M).
 
     Args:
@@ -122,21 +120,52 @@ def escape_room_step(
         An :class:`EscapeRoomOutcome`.
     """
     door_open = escape_room_door_open(action, min_at_lever)
-    stayed = action == position
-    reward = torch.where(
-        door_open.unsqueeze(-1) & (action == DOOR),
-        REWARD_DOOR,
-        torch.where(stayed, REWARD_STAY, REWARD_MOVE),
-    )
-    terminated = door_open & (action == DOOR).any(-1)
+    at_door = action == DOOR
+    exits = door_open.unsqueeze(-1) & at_door
+    stayed = (action == position).to(torch.float32)
+    reward = stayed.mul_(REWARD_STAY - REWARD_MOVE).add_(REWARD_MOVE).masked_fill_(exits, REWARD_DOOR)
+    terminated = exits.any(-1)
     return EscapeRoomOutcome(reward, action, door_open, terminated)
 
 
+_INDEX_CACHE: dict[tuple, torch.Tensor] = {}
+
+
+def _cached(name: str, n: int, device, build) -> torch.Tensor:
+    key = (name, n, str(device))
+    value = _INDEX_CACHE.get(key)
+    if value is None:
+        value = build()
+        _INDEX_CACHE[key] = value
+    return value
+
+
 def others_index(n_agents: int, device: torch.device | str | None = None) -> torch.Tensor:
-    """``[N, N-1]`` int64: row i lists the other agents ``j != i`` in increasing order."""
-    full = torch.arange(n_agents, device=device).expand(n_agents, n_agents)
-    mask = ~torch.eye(n_agents, dtype=torch.bool, device=device)
-    return full[mask].view(n_agents, n_agents - 1)
+    """``[N, N-1]`` int64: row i lists the other agents ``j != i`` in increasing order (cached)."""
+
+    def build():
+        full = torch.arange(n_agents, device=device).expand(n_agents, n_agents)
+        mask = ~torch.eye(n_agents, dtype=torch.bool, device=device)
+        return full[mask].view(n_agents, n_agents - 1)
+
+    return _cached("others", n_agents, device, build)
+
+
+def _observation_index(n_agents: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat gather indices building every agent's observation from the joint state."""
+
+    def build_pos():
+        order = torch.cat([torch.arange(n_agents).unsqueeze(-1), others_index(n_agents)], dim=-1)
+        idx = order.unsqueeze(-1) * N_POSITIONS + torch.arange(N_POSITIONS)
+        return idx.flatten(-2).to(device)  # [N, 3N]
+
+    def build_given():
+        return (torch.arange(n_agents).unsqueeze(-1) * n_agents + others_index(n_agents)).to(device)
+
+    return (
+        _cached("obs_pos", n_agents, device, build_pos),
+        _cached("obs_given", n_agents, device, build_given),
+    )
 
 
 def escape_room_observation(position: torch.Tensor, total_given: torch.Tensor) -> torch.Tensor:
@@ -151,12 +180,10 @@ def escape_room_observation(position: torch.Tensor, total_given: torch.Tensor) -
         ``[onehot3(pos_i), onehot3(pos_j) for j != i, total_given[i, j] for j != i]``.
     """
     n = position.shape[-1]
-    idx = others_index(n, position.device)  # [N, N-1]
-    onehot = torch.nn.functional.one_hot(position, N_POSITIONS).to(total_given.dtype)  # [*B,N,3]
-    own = onehot  # [*B, N, 3]
-    others = onehot[..., idx, :].flatten(-2)  # [*B, N, 3(N-1)]
-    given = torch.gather(total_given, -1, idx.expand(*total_given.shape[:-2], n, n - 1))
-    return torch.cat([own, others, given], dim=-1)
+    pos_idx, given_idx = _observation_index(n, position.device)
+    onehot = torch.nn.functional.one_hot(position, N_POSITIONS).to(total_given.dtype).flatten(-2)
+    given = total_given.flatten(-2)
+    return torch.cat([onehot[..., pos_idx], given[..., given_idx]], dim=-1)
 
 
 def escape_room_obs_dim(n_agents: int) -> int:
@@ -226,7 +253,10 @@ def ipd_optimum_per_step() -> float:
 
 
 def incentive_received(incentive: torch.Tensor) -> torch.Tensor:
-    """``[*B, N, 1]``: what each agent receives — column sums of ``[*B, N, N]`` without the diagonal."""
+    """``[*B, N, 1]``: what each agent receives.
+
+    Column sums of ``[*B, N, N]`` without the diagonal.
+    """
     return off_diagonal(incentive).sum(-2).unsqueeze(-1)
 
 
@@ -238,5 +268,5 @@ def incentive_given(incentive: torch.Tensor) -> torch.Tensor:
 def off_diagonal(incentive: torch.Tensor) -> torch.Tensor:
     """Zero the diagonal (an agent's incentive to itself is ignored everywhere)."""
     n = incentive.shape[-1]
-    eye = torch.eye(n, dtype=torch.bool, device=incentive.device)
+    eye = _cached("eye", n, incentive.device, lambda: torch.eye(n, dtype=torch.bool, device=incentive.device))
     return incentive.masked_fill(eye, 0.0)

@@ -23,7 +23,7 @@ from torchrl.modules.tensordict_module.exploration import ExplorationType
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
-from pimbot_rl.modules.mlp import AgentMLP, agent_mlp
+from pimbot_rl.modules.mlp import AgentMLP, PreparedMLP, agent_mlp
 
 
 def mixture_probs(logits: torch.Tensor, epsilon: torch.Tensor | float) -> torch.Tensor:
@@ -84,28 +84,56 @@ class PolicyNet(nn.Module):
         n_param_dims: int | None = None,
     ) -> torch.Tensor:
         """Probabilities under ``params`` (same order as :meth:`parameter_list`)."""
-        weights, biases = self._split(params)
+        weights, biases = self.mlp.split(params)
         n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
         logits = agent_mlp(obs, weights, biases, n_param_dims)
         return mixture_probs(logits, self.epsilon if epsilon is None else epsilon)
 
-    def _split(self, params: Sequence[torch.Tensor]):
-        it = iter(params)
-        weights, biases = [], []
-        for b in self.mlp.biases():
-            weights.append(next(it))
-            biases.append(next(it) if b is not None else None)
-        return weights, biases
+    def prepared(self, params: Sequence[torch.Tensor] | None = None, epsilon: float = 0.0):
+        """A fast no-grad ``obs -> probs`` callable for repeated evaluation (rollouts).
+
+        With ``params=None`` it reads the module's own parameters through views, so it stays
+        valid across in-place updates of them.
+        """
+        mlp = _prepared(self, params)
+        keep, floor = 1.0 - float(epsilon), float(epsilon) / self.n_actions
+
+        def probs(obs: torch.Tensor) -> torch.Tensor:
+            return torch.softmax(mlp(obs), dim=-1).mul_(keep).add_(floor)
+
+        return probs
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return mixture_probs(self.mlp(obs), self.epsilon)
 
 
+_ONEHOT_INDEX: dict[tuple, torch.Tensor] = {}
+
+
+def _prepared(module, params) -> PreparedMLP:
+    """A :class:`PreparedMLP` of explicit ``params``, or a cached one viewing the module's own."""
+    if params is not None:
+        return PreparedMLP(*module.mlp.split(params), module.mlp.n_param_dims)
+    own = module.parameter_list()
+    cached = module.__dict__.get("_prepared_cache")
+    if cached is None or any(a is not b for a, b in zip(cached[0], own)):
+        with torch.no_grad():
+            cached = (own, PreparedMLP(*module.mlp.split([p.detach() for p in own]), module.mlp.n_param_dims))
+        module.__dict__["_prepared_cache"] = cached
+    return cached[1]
+
+
 def others_actions_onehot(action: torch.Tensor, n_actions: int, dtype=torch.float32) -> torch.Tensor:
     """``[*B, N] -> [*B, N, (N-1)·|A|]``: for agent i the one-hots of every j != i, in order."""
     n = action.shape[-1]
-    onehot = torch.nn.functional.one_hot(action, n_actions).to(dtype)
-    return onehot[..., rules.others_index(n, action.device), :].flatten(-2)
+    key = (n, n_actions, str(action.device))
+    idx = _ONEHOT_INDEX.get(key)
+    if idx is None:
+        others = rules.others_index(n, action.device)
+        idx = (others.unsqueeze(-1) * n_actions + torch.arange(n_actions, device=action.device)).flatten(-2)
+        _ONEHOT_INDEX[key] = idx
+    onehot = torch.nn.functional.one_hot(action, n_actions).to(dtype).flatten(-2)
+    return onehot[..., idx]
 
 
 class IncentiveNet(nn.Module):
@@ -142,8 +170,9 @@ class IncentiveNet(nn.Module):
         if not r_max > 0:
             raise ValueError(f"r_max must be > 0, got {r_max}")
         in_dim = obs_dim + (n_agents - 1) * n_actions
-        self.mlp = AgentMLP(in_dim, hidden, n_agents, n_agents, param_shape, out_bias=False,
-                            generators=generators)
+        self.mlp = AgentMLP(
+            in_dim, hidden, n_agents, n_agents, param_shape, out_bias=False, generators=generators
+        )
         self.n_actions = int(n_actions)
         self.n_agents = int(n_agents)
         self.r_max = float(r_max)
@@ -164,15 +193,23 @@ class IncentiveNet(nn.Module):
         n_param_dims: int | None = None,
     ) -> torch.Tensor:
         """Incentives ``[*B, N, N]`` under ``params`` (order of :meth:`parameter_list`)."""
-        it = iter(params)
-        weights, biases = [], []
-        for b in self.mlp.biases():
-            weights.append(next(it))
-            biases.append(next(it) if b is not None else None)
+        weights, biases = self.mlp.split(params)
         x = torch.cat([obs, others_actions_onehot(action, self.n_actions, obs.dtype)], dim=-1)
         n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
         out = agent_mlp(x, weights, biases, n_param_dims)
-        return torch.sigmoid(out) * self.r_max * self._offdiag.to(out.dtype)
+        return torch.sigmoid(out) * (self.r_max * self._offdiag).to(out.dtype)
+
+    def prepared(self, params: Sequence[torch.Tensor] | None = None):
+        """A fast no-grad ``(obs, action) -> incentive`` callable for rollouts."""
+        mlp = _prepared(self, params)
+        scale = self.r_max * self._offdiag
+        n_actions = self.n_actions
+
+        def incentive(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            x = torch.cat([obs, others_actions_onehot(action, n_actions, obs.dtype)], dim=-1)
+            return torch.sigmoid_(mlp(x)).mul_(scale)
+
+        return incentive
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.functional(self.parameter_list(), obs, action)

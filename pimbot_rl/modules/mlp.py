@@ -20,14 +20,6 @@ import torch
 from torch import nn
 
 
-def _broadcast_param(p: torch.Tensor, n_param_dims: int, n_extra: int, core_dims: int) -> torch.Tensor:
-    """Insert ``n_extra`` singleton dims after the parameter batch dims of ``p``."""
-    if n_extra == 0:
-        return p
-    shape = p.shape
-    return p.view(*shape[:n_param_dims], *([1] * n_extra), *shape[n_param_dims:])
-
-
 def agent_mlp(
     x: torch.Tensor,
     weights: Sequence[torch.Tensor],
@@ -35,7 +27,7 @@ def agent_mlp(
     n_param_dims: int,
     activation=torch.relu,
 ) -> torch.Tensor:
-    """Evaluate a stack of per-agent MLPs.
+    """Evaluate a stack of per-agent MLPs with one batched matmul per layer.
 
     Args:
         x: ``[*P, *E, N, in]`` inputs. Leading dims of size 1 broadcast against ``P``.
@@ -53,16 +45,61 @@ def agent_mlp(
             f"input of shape {list(x.shape)} has fewer dims than the {n_param_dims} parameter "
             "batch dims + (n_agents, features) the network expects"
         )
-    h = x
+    w0 = weights[0]
+    param_shape = w0.shape[:n_param_dims]
+    n_agents = w0.shape[n_param_dims]
+    if tuple(x.shape[:n_param_dims]) != tuple(param_shape):
+        x = x.expand(*param_shape, *x.shape[n_param_dims:])
+    extra_shape = x.shape[n_param_dims:-2]
+    # [*P, *E, N, in] -> [prod(P)·N, prod(E), in]: one bmm per layer for every (seed, agent)
+    h = x.movedim(-2, n_param_dims).reshape(-1, math.prod(extra_shape), x.shape[-1])
     last = len(weights) - 1
     for l, (w, b) in enumerate(zip(weights, biases)):
-        w = _broadcast_param(w, n_param_dims, n_extra, 3)
-        h = torch.matmul(h.unsqueeze(-2), w).squeeze(-2)
+        w = w.reshape(-1, w.shape[-2], w.shape[-1])
         if b is not None:
-            h = h + _broadcast_param(b, n_param_dims, n_extra, 2)
+            h = torch.baddbmm(b.reshape(-1, 1, b.shape[-1]), h, w)
+        else:
+            h = torch.bmm(h, w)
         if l != last:
             h = activation(h)
-    return h
+    out = h.view(*param_shape, n_agents, *extra_shape, h.shape[-1])
+    return out.movedim(n_param_dims, -2)
+
+
+class PreparedMLP:
+    """An :func:`agent_mlp` with its weights pre-reshaped for repeated no-grad calls.
+
+    Used by the trainer's rollouts, which evaluate the same parameters at every step: the
+    per-call work is then one ``baddbmm`` (+ activation) per layer.
+    """
+
+    def __init__(self, weights, biases, n_param_dims: int, activation=torch.relu) -> None:
+        w0 = weights[0]
+        self.param_shape = tuple(w0.shape[:n_param_dims])
+        self.n_param_dims = n_param_dims
+        self.n_agents = w0.shape[n_param_dims]
+        self.weights = [w.reshape(-1, w.shape[-2], w.shape[-1]) for w in weights]
+        self.biases = [None if b is None else b.reshape(-1, 1, b.shape[-1]) for b in biases]
+        self.activation = activation
+        self.out_features = weights[-1].shape[-1]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.n_param_dims
+        extra_shape = x.shape[p:-2]
+        rows = math.prod(extra_shape)
+        if rows == 1:  # [*P, 1.., N, in] is already [prod(P)·N, 1, in] in memory
+            h = x.reshape(-1, 1, x.shape[-1])
+        else:
+            h = x.movedim(-2, p).reshape(-1, rows, x.shape[-1])
+        last = len(self.weights) - 1
+        for l, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.bmm(h, w) if b is None else torch.baddbmm(b, h, w)
+            if l != last:
+                h = self.activation(h)
+        if rows == 1:
+            return h.view(*self.param_shape, *extra_shape, self.n_agents, self.out_features)
+        out = h.view(*self.param_shape, self.n_agents, *extra_shape, self.out_features)
+        return out.movedim(p, -2)
 
 
 class AgentMLP(nn.Module):
@@ -101,8 +138,7 @@ class AgentMLP(nn.Module):
         dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__()
-        for name, v in (("in_features", in_features), ("out_features", out_features),
-                        ("n_agents", n_agents)):
+        for name, v in (("in_features", in_features), ("out_features", out_features), ("n_agents", n_agents)):
             if int(v) < 1:
                 raise ValueError(f"{name} must be >= 1, got {v}")
         if any(int(h) < 1 for h in hidden):
@@ -144,6 +180,15 @@ class AgentMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return agent_mlp(x, self.weights(), self.biases(), self.n_param_dims)
+
+    def split(self, params: Sequence[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor | None]]:
+        """Split a flat ``[w0, b0, w1, b1, ...]`` list (no entry for a missing bias)."""
+        it = iter(params)
+        weights, biases = [], []
+        for l in range(self.n_layers):
+            weights.append(next(it))
+            biases.append(next(it) if getattr(self, f"bias{l}") is not None else None)
+        return weights, biases
 
     def extra_repr(self) -> str:
         return (

@@ -227,39 +227,39 @@ class LIOLoss(LossModule):
     def _replay_act(self, incentive: torch.Tensor, td: TensorDictBase, obs, action) -> torch.Tensor:
         if not self.act_transforms:
             return incentive
-        view = TensorDict(
-            {keys.INCENTIVE: incentive, keys.ACTION: action, keys.OBSERVATION: obs},
-            batch_size=action.shape[:-1],
-        )
+        data = {keys.INCENTIVE: incentive, keys.ACTION: action, keys.OBSERVATION: obs}
         recorded = td.get(self.tensor_keys.incentive, None)
         for t in self.act_transforms:
-            view = t.replay(view, recorded) if hasattr(t, "replay") else t(view)
-        return view.get(keys.INCENTIVE)
+            data = t.replay(data, recorded) if hasattr(t, "replay") else t.apply_to(data)
+        return data[keys.INCENTIVE]
 
     def _learn_view(self, incentive: torch.Tensor, reward: torch.Tensor, model: bool):
-        """Apply learn-time transforms; returns (learning reward ``[.., T, N]``, scale ``[.., N]``)."""
+        """Apply learn-time transforms to ``[G, *B, T, N, N]`` incentives and ``[G?, *B, T, N]`` rewards.
+
+        Returns the learning reward ``[.., T, N]`` (extrinsic + received) and the per-agent
+        objective scale (``None`` when no transform sets one).
+        """
         transforms = [
-            t for t in self.learn_transforms
+            t
+            for t in self.learn_transforms
             if not (model and getattr(t, "adversarial", False) and not self.lookahead_models_adversary)
         ]
         scale = None
         if transforms:
             shape = incentive.shape[:-2]
-            view = TensorDict(
-                {
-                    keys.INCENTIVE: incentive,
-                    keys.REWARD: reward.unsqueeze(-1).expand(*shape, self.n_agents, 1),
-                    keys.OBJECTIVE_SCALE: torch.ones(
-                        (*shape, self.n_agents, 1), dtype=reward.dtype, device=reward.device
-                    ),
-                },
-                batch_size=shape,
-            )
+            data = {
+                keys.INCENTIVE: incentive,
+                keys.REWARD: reward.unsqueeze(-1).expand(*shape, self.n_agents, 1),
+                keys.OBJECTIVE_SCALE: torch.ones(
+                    (*shape, self.n_agents, 1), dtype=reward.dtype, device=reward.device
+                ),
+                keys.LEAD_DIMS: 1,
+            }
             for t in transforms:
-                view = t(view)
-            incentive = view.get(keys.INCENTIVE)
-            reward = view.get(keys.REWARD).squeeze(-1)
-            scale = view.get(keys.OBJECTIVE_SCALE).squeeze(-1)
+                data = t.apply_to(data)
+            incentive = data[keys.INCENTIVE]
+            reward = data[keys.REWARD].squeeze(-1)
+            scale = data[keys.OBJECTIVE_SCALE].squeeze(-1)
         received = incentive.sum(-2)  # column sums: what every recipient gets (diag is zero)
         return reward + received, scale
 
@@ -312,15 +312,24 @@ class LIOLoss(LossModule):
         learning_reward, scale = self._learn_view(matrices, reward.unsqueeze(0), model=True)
         theta_in = [_expand_front(t, g) for t in theta]
         j_model = self._inner_objective(
-            theta_in, obs.unsqueeze(0), action.unsqueeze(0), learning_reward, valid.unsqueeze(0),
-            scale, p + 1,
+            theta_in,
+            obs.unsqueeze(0),
+            action.unsqueeze(0),
+            learning_reward,
+            valid.unsqueeze(0),
+            scale,
+            p + 1,
         )
         grads = torch.autograd.grad(j_model.sum(), theta_in, create_graph=True)
         model_params = F.sgd_step(theta_in, grads, beta)
 
         if self._has_hidden_transforms():
-            lr_actual, scale_actual = self._learn_view(inc.detach(), reward, model=False)
-            j_actual = self._inner_objective(theta, obs, action, lr_actual, valid, scale_actual, p)
+            lr_actual, scale_actual = self._learn_view(
+                inc.detach().unsqueeze(0), reward.unsqueeze(0), model=False
+            )
+            j_actual = self._inner_objective(
+                theta, obs, action, lr_actual[0], valid, None if scale_actual is None else scale_actual[0], p
+            )
             grads_actual = torch.autograd.grad(j_actual.sum(), theta, retain_graph=True)
             next_params = [(t + beta * gr).detach() for t, gr in zip(theta, grads_actual)]
         else:
@@ -411,4 +420,3 @@ class LIOLoss(LossModule):
 
 def _as_tuple(key: NestedKey) -> tuple:
     return key if isinstance(key, tuple) else (key,)
-

@@ -98,20 +98,18 @@ class PGLoss(LossModule):
         valid = valid.reshape(action.shape[:-1]).bool()
         scale = None
         if self.learn_transforms:
-            view = TensorDict(
-                {
-                    keys.REWARD: reward.reshape(*action.shape, 1).to(obs.dtype),
-                    keys.INCENTIVE: torch.zeros(
-                        (*action.shape, self.n_agents), dtype=obs.dtype, device=obs.device
-                    ),
-                    keys.OBJECTIVE_SCALE: torch.ones((*action.shape, 1), dtype=obs.dtype, device=obs.device),
-                },
-                batch_size=action.shape[:-1],
-            )
+            data = {
+                keys.REWARD: reward.reshape(1, *action.shape, 1).to(obs.dtype),
+                keys.INCENTIVE: torch.zeros(
+                    (1, *action.shape, self.n_agents), dtype=obs.dtype, device=obs.device
+                ),
+                keys.OBJECTIVE_SCALE: torch.ones((1, *action.shape, 1), dtype=obs.dtype, device=obs.device),
+                keys.LEAD_DIMS: 1,
+            }
             for t in self.learn_transforms:
-                view = t(view)
-            reward = view.get(keys.REWARD)
-            scale = view.get(keys.OBJECTIVE_SCALE).squeeze(-1)
+                data = t.apply_to(data)
+            reward = data[keys.REWARD][0]
+            scale = data[keys.OBJECTIVE_SCALE][0].squeeze(-1)
         reward = reward.reshape(action.shape).to(obs.dtype)
         params = self.policy_net.parameter_list() if params is None else params
         probs = self.policy_net.functional(params, obs)

@@ -42,6 +42,8 @@ class EnvConfig:
     """Escape Room: random start positions"""
     options: dict[str, Any] = field(default_factory=dict)
     """extra keyword arguments of the env constructor (robot room physics, ...)"""
+    reference: dict[str, Any] = field(default_factory=dict)
+    """the reference hyperparameters of this game (read by the algorithm presets)"""
 
     @property
     def game(self) -> str:
@@ -116,6 +118,8 @@ class TrainConfig:
     """where eval.csv, config.yaml and checkpoints go"""
     resume: bool = False
     """continue from run_dir/checkpoint.pt"""
+    overwrite: bool = False
+    """replace an existing run in run_dir (without it, an existing run is never touched)"""
     logger: list[str] = field(default_factory=lambda: ["csv"])
     """TorchRL loggers: any of ``csv``, ``wandb`` (offline)"""
     progress: bool = True
@@ -182,10 +186,14 @@ class TrainConfig:
         _choice("algorithm.name", a.name, ALGORITHMS)
         for name in ("policy_hidden", "incentive_hidden"):
             sizes = getattr(a, name)
-            if not isinstance(sizes, (list, tuple)) or not sizes or any(
-                isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in sizes
+            if (
+                not isinstance(sizes, (list, tuple))
+                or not sizes
+                or any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in sizes)
             ):
-                raise ConfigError(f"algorithm.{name}: expected a non-empty list of positive ints, got {sizes!r}")
+                raise ConfigError(
+                    f"algorithm.{name}: expected a non-empty list of positive ints, got {sizes!r}"
+                )
         _positive("algorithm.r_max", a.r_max)
         for name in ("lr_actor", "lr_incentive", "lr_cost", "cost_coeff", "entropy_coeff"):
             _nonneg(f"algorithm.{name}", getattr(a, name))
@@ -194,17 +202,27 @@ class TrainConfig:
         _unit("algorithm.epsilon_end", a.epsilon_end)
         _int("algorithm.epsilon_div", a.epsilon_div, 1)
         if a.separate_givers is not None and not isinstance(a.separate_givers, bool):
-            raise ConfigError(f"algorithm.separate_givers: expected true, false or null, got {a.separate_givers!r}")
+            raise ConfigError(
+                f"algorithm.separate_givers: expected true, false or null, got {a.separate_givers!r}"
+            )
         n = e.n_agents
-        if isinstance(self.adversary, bool) or not isinstance(self.adversary, int) or not 0 <= self.adversary < n:
-            raise ConfigError(f"adversary: must be an agent index in [0, {n}) for {e.name}, got {self.adversary!r}")
+        if (
+            isinstance(self.adversary, bool)
+            or not isinstance(self.adversary, int)
+            or not 0 <= self.adversary < n
+        ):
+            raise ConfigError(
+                f"adversary: must be an agent index in [0, {n}) for {e.name}, got {self.adversary!r}"
+            )
         for name in ("manipulation", "defence"):
             value = getattr(self, name)
             if not isinstance(value, dict) or not isinstance(value.get("name"), str):
                 raise ConfigError(f"{name}: expected a mapping with a string 'name', got {value!r}")
         if self.seeds is not None:
-            if not isinstance(self.seeds, (list, tuple)) or not self.seeds or any(
-                isinstance(s, bool) or not isinstance(s, int) for s in self.seeds
+            if (
+                not isinstance(self.seeds, (list, tuple))
+                or not self.seeds
+                or any(isinstance(s, bool) or not isinstance(s, int) for s in self.seeds)
             ):
                 raise ConfigError(f"seeds: expected a non-empty list of ints, got {self.seeds!r}")
             if len(set(self.seeds)) != len(self.seeds):
@@ -226,7 +244,7 @@ class TrainConfig:
         for lg in loggers:
             _choice("logger", lg, LOGGERS)
         self.logger = list(loggers)
-        for name in ("resume", "progress", "eval_video"):
+        for name in ("resume", "overwrite", "progress", "eval_video"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         if not isinstance(self.device, str):

@@ -12,6 +12,7 @@ integer mixer (the "lowbias32" finaliser), so:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -64,6 +65,10 @@ class SeedStreams:
         self._keys = torch.tensor(keys, dtype=torch.int64, device=self.device)
         self.counter = 0
         self._index_cache: dict[int, torch.Tensor] = {}
+        self.block = 64
+        self._block: torch.Tensor | None = None
+        self._block_start = 0
+        self._block_n = 0
 
     @property
     def n_streams(self) -> int:
@@ -77,16 +82,30 @@ class SeedStreams:
         return idx
 
     def uniform(self, shape: Sequence[int], dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """``[n_seeds, *shape]`` uniforms in ``[0, 1)`` (24 random bits); advances the counter."""
+        """``[n_seeds, *shape]`` uniforms in ``[0, 1)`` (24 random bits); advances the counter.
+
+        Draw ``c`` of seed ``s`` is a pure function of ``(s, c, element index)``; draws of one
+        shape are produced in blocks of :attr:`block` calls, which changes no value.
+        """
         shape = tuple(int(s) for s in shape)
-        n = 1
-        for s in shape:
-            n *= s
-        base = _mix32(self._keys ^ _mix_int(self.counter * 0x27D4EB2F + 0x165667B1))
+        n = math.prod(shape)
+        c = self.counter
         self.counter += 1
-        h = _mix32(base.unsqueeze(-1) + self._index(n))
-        u = (h >> 8).to(dtype) * (1.0 / 16777216.0)
-        return u.view(self.n_streams, *shape)
+        if (
+            self._block is None
+            or self._block_n != n
+            or not (self._block_start <= c < self._block_start + self.block)
+        ):
+            self._block = self._make_block(c, n)
+            self._block_start, self._block_n = c, n
+        u = self._block[:, c - self._block_start]
+        return u.to(dtype).view(self.n_streams, *shape)
+
+    def _make_block(self, start: int, n: int) -> torch.Tensor:
+        calls = torch.arange(start, start + self.block, dtype=torch.int64, device=self.device)
+        base = _mix32(self._keys.unsqueeze(-1) ^ _mix32(calls * 0x27D4EB2F + 0x165667B1))  # [S, K]
+        h = _mix32(base.unsqueeze(-1) + self._index(n))  # [S, K, n]
+        return (h >> 8).to(torch.float32) * (1.0 / 16777216.0)
 
     def state_dict(self) -> dict:
         return {"seeds": list(self.seeds), "counter": int(self.counter)}

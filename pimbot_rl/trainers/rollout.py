@@ -45,6 +45,7 @@ def rollout(
     generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
     record_incentive: bool = True,
+    record_extras: Sequence | None = None,
     policy_params: Sequence[torch.Tensor] | None = None,
 ) -> TensorDict:
     """Collect one episode in every element of ``batch_shape`` (``(n_seeds, episodes)``).
@@ -61,6 +62,7 @@ def rollout(
             move and incentive before the env sees them; what they produce is what is recorded.
         generator: torch generator for cores that randomise their start state.
         policy_params: act with these policy parameters instead of the module's own (θ̂).
+        record_extras: which of the core's extra outputs to record (default: all).
 
     Returns:
         A tensordict ``[S, E, T']`` (``T' <= max_steps``) with ``("agents", "observation" |
@@ -72,10 +74,12 @@ def rollout(
     device = torch.device(device)
     state = core.reset(None, None, device, generator, batch_shape)
     alive = torch.ones(batch_shape, dtype=torch.bool, device=device)
-    eps = torch.tensor(float(epsilon))
-    params = policy.parameter_list() if policy_params is None else list(policy_params)
+    act_probs = policy.prepared(policy_params, epsilon)
+    give = incentive.prepared() if incentive is not None else None
     zeros_inc = None
-    steps: dict[str, list[torch.Tensor]] = {k: [] for k in ("obs", "action", "inc", "reward", "valid", "term")}
+    steps: dict[str, list[torch.Tensor]] = {
+        k: [] for k in ("obs", "action", "inc", "reward", "valid", "term")
+    }
     extras: dict = {}
     intended: list[torch.Tensor] = []
     # one draw per rollout (not per step): a seed's stream must not depend on when the other
@@ -83,10 +87,10 @@ def rollout(
     u_all = streams.uniform((core.max_steps, *batch_shape[1:], n))
     for t in range(core.max_steps):
         obs = core.observe(state)
-        probs = policy.functional(params, obs, eps)
+        probs = act_probs(obs)
         action = sample_categorical(probs, u_all[:, t])
-        if incentive is not None:
-            inc = incentive.functional(incentive.parameter_list(), obs, action)
+        if give is not None:
+            inc = give(obs, action)
         else:
             if zeros_inc is None:
                 zeros_inc = torch.zeros((*batch_shape, n, n), device=device)
@@ -107,7 +111,8 @@ def rollout(
         steps["valid"].append(alive)
         steps["term"].append(out.terminated & alive)
         for key, value in out.extras.items():
-            extras.setdefault(key, []).append(value)
+            if record_extras is None or key in record_extras:
+                extras.setdefault(key, []).append(value)
         alive = alive & ~out.terminated
         if not bool(alive.any()):
             break

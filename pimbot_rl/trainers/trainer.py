@@ -50,6 +50,10 @@ class NonFiniteError(RuntimeError):
     """A loss, reward or incentive became NaN/inf; the message names the episode and seeds."""
 
 
+class RunDirExistsError(FileExistsError):
+    """The run directory already holds a run and neither resume nor overwrite was asked."""
+
+
 class Callback:
     """Hooks called by :class:`Trainer` (override the ones you need)."""
 
@@ -57,7 +61,9 @@ class Callback:
 
     def on_iteration_end(self, trainer: Trainer, losses: dict[str, float] | None) -> None: ...
 
-    def on_evaluation_end(self, trainer: Trainer, metrics: dict[str, torch.Tensor], rows: list[dict]) -> None: ...
+    def on_evaluation_end(
+        self, trainer: Trainer, metrics: dict[str, torch.Tensor], rows: list[dict]
+    ) -> None: ...
 
     def on_train_end(self, trainer: Trainer) -> None: ...
 
@@ -106,44 +112,73 @@ class Trainer:
         self.n_seeds = len(self.seeds)
         self.game = e.game
         self.core = make_core(
-            e.kind, n_agents=e.n_agents, min_at_lever=e.min_at_lever, max_steps=e.max_steps,
-            randomize=e.randomize, options=e.options,
+            e.kind,
+            n_agents=e.n_agents,
+            min_at_lever=e.min_at_lever,
+            max_steps=e.max_steps,
+            randomize=e.randomize,
+            options=e.options,
         )
         self.n_agents = self.core.n_agents
         gens = [torch.Generator().manual_seed(int(s) & 0x7FFFFFFFFFFFFFFF) for s in self.seeds]
         shape = (self.n_seeds,)
         self.policy = PolicyNet(
-            self.core.obs_dim, self.core.n_actions, self.n_agents, a.policy_hidden, shape,
-            epsilon=a.epsilon_start, generators=gens,
+            self.core.obs_dim,
+            self.core.n_actions,
+            self.n_agents,
+            a.policy_hidden,
+            shape,
+            epsilon=a.epsilon_start,
+            generators=gens,
         ).to(self.device)
         self.is_lio = a.name == "lio"
         self.incentive: IncentiveNet | None = None
         from pimbot_rl.transforms.registry import build_transforms
 
         self.act_transforms, self.learn_transforms = build_transforms(
-            cfg.manipulation, cfg.defence, n_agents=self.n_agents, adversary=cfg.adversary,
-            stay_action=self.core.stay_action, r_max=a.r_max, n_actions=self.core.n_actions,
+            cfg.manipulation,
+            cfg.defence,
+            n_agents=self.n_agents,
+            adversary=cfg.adversary,
+            stay_action=self.core.stay_action,
+            r_max=a.r_max,
+            n_actions=self.core.n_actions,
             seed=self.seeds[0],
         )
         if self.is_lio:
             self.incentive = IncentiveNet(
-                self.core.obs_dim, self.core.n_actions, self.n_agents, a.incentive_hidden,
-                a.r_max, shape, generators=gens,
+                self.core.obs_dim,
+                self.core.n_actions,
+                self.n_agents,
+                a.incentive_hidden,
+                a.r_max,
+                shape,
+                generators=gens,
             ).to(self.device)
             self.loss = LIOLoss(
-                self.policy, self.incentive, lookahead_lr=a.lr_actor, gamma=a.gamma,
-                entropy_coeff=a.entropy_coeff, cost_coeff=a.cost_coeff,
-                act_transforms=self.act_transforms, learn_transforms=self.learn_transforms,
+                self.policy,
+                self.incentive,
+                lookahead_lr=a.lr_actor,
+                gamma=a.gamma,
+                entropy_coeff=a.entropy_coeff,
+                cost_coeff=a.cost_coeff,
+                act_transforms=self.act_transforms,
+                learn_transforms=self.learn_transforms,
                 lookahead_models_adversary=a.lookahead_models_adversary,
                 separate_givers=a.separate_givers,
             )
             eta = self.incentive.parameter_list()
-            self.opt_incentive = torch.optim.Adam(eta, lr=a.lr_incentive, foreach=True)
-            self.opt_cost = torch.optim.Adam(eta, lr=a.lr_cost, foreach=True) if a.cost_coeff > 0 else None
+            self.opt_incentive = torch.optim.Adam(eta, lr=a.lr_incentive, fused=True)
+            self.opt_cost = torch.optim.Adam(eta, lr=a.lr_cost, fused=True) if a.cost_coeff > 0 else None
         else:
-            self.loss = PGLoss(self.policy, gamma=a.gamma, entropy_coeff=a.entropy_coeff,
-                               learn_transforms=self.learn_transforms)
+            self.loss = PGLoss(
+                self.policy,
+                gamma=a.gamma,
+                entropy_coeff=a.entropy_coeff,
+                learn_transforms=self.learn_transforms,
+            )
             self.opt_incentive = self.opt_cost = None
+        self._transforms = [*self.act_transforms, *self.learn_transforms]
         self.streams = SeedStreams(self.seeds, self.device)
         self.eval_streams = SeedStreams([s ^ EVAL_SALT for s in self.seeds], self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(self.seeds[0] & 0x7FFFFFFF)
@@ -151,9 +186,12 @@ class Trainer:
         self.last_eval: dict[str, float] = {}
         self.run_dir = Path(cfg.run_dir)
         self._stop_signal: int | None = None
+        self._final_metrics: dict[str, list[float]] = {}
         self._loggers: list[Any] = []
         extras = [n for n in ("energy", "distance") if n in _extra_names(self.core)]
         self.columns = metric_columns(self.game, self.n_agents, extras)
+        # the metrics only need the robots' energy/distance among the core's extras
+        self._record_extras = [k for k in self.core.extra_specs() if _key_name(k) in extras]
 
     # --------------------------------------------------------------- state
     def epsilon(self) -> float:
@@ -166,9 +204,9 @@ class Trainer:
             "config": self.cfg.to_dict(),
             "episode": self.episode,
             "policy": [p.detach().clone() for p in self.policy.parameter_list()],
-            "incentive": [] if self.incentive is None else [
-                p.detach().clone() for p in self.incentive.parameter_list()
-            ],
+            "incentive": []
+            if self.incentive is None
+            else [p.detach().clone() for p in self.incentive.parameter_list()],
             "opt_incentive": None if self.opt_incentive is None else self.opt_incentive.state_dict(),
             "opt_cost": None if self.opt_cost is None else self.opt_cost.state_dict(),
             "streams": self.streams.state_dict(),
@@ -186,8 +224,10 @@ class Trainer:
                 "(only episodes, eval/checkpoint periods, loggers and progress may change)"
             )
         with torch.no_grad():
-            for name, params in (("policy", self.policy.parameter_list()),
-                                 ("incentive", [] if self.incentive is None else self.incentive.parameter_list())):
+            for name, params in (
+                ("policy", self.policy.parameter_list()),
+                ("incentive", [] if self.incentive is None else self.incentive.parameter_list()),
+            ):
                 saved_params = state[name]
                 if len(saved_params) != len(params) or any(
                     s.shape != p.shape for s, p in zip(saved_params, params)
@@ -213,12 +253,26 @@ class Trainer:
         return path
 
     # ---------------------------------------------------------- iterations
-    def _rollout(self, batch: tuple[int, int], streams: SeedStreams, epsilon: float,
-                 params: list[torch.Tensor] | None = None, act_transforms=None) -> TensorDict:
+    def _rollout(
+        self,
+        batch: tuple[int, int],
+        streams: SeedStreams,
+        epsilon: float,
+        params: list[torch.Tensor] | None = None,
+        act_transforms=None,
+    ) -> TensorDict:
         return rollout(
-            self.core, self.policy, self.incentive, batch, streams, epsilon=epsilon,
+            self.core,
+            self.policy,
+            self.incentive,
+            batch,
+            streams,
+            epsilon=epsilon,
             act_transforms=self.act_transforms if act_transforms is None else act_transforms,
-            generator=self.generator, device=self.device, policy_params=params,
+            generator=self.generator,
+            device=self.device,
+            policy_params=params,
+            record_extras=self._record_extras,
         )
 
     def iteration(self) -> dict[str, torch.Tensor]:
@@ -226,7 +280,11 @@ class Trainer:
         eps = self.epsilon()
         self.policy.epsilon.fill_(eps)
         batch = (self.n_seeds, self.cfg.episodes_per_iter)
+        for t in self._transforms:
+            t.set_episode(self.episode)
         tau = self._rollout(batch, self.streams, eps)
+        for t in self.learn_transforms:
+            t.update(tau)  # online statistics of the defences (what was actually sent)
         if not self.is_lio:
             theta = self.policy.parameter_list()
             out = self.loss(tau)
@@ -276,8 +334,17 @@ class Trainer:
 
     # ---------------------------------------------------------------- loop
     def _setup_run_dir(self) -> rio.EvalCSV:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         ckpt = self.run_dir / "checkpoint.pt"
+        existing = [p for p in ("eval.csv", "checkpoint.pt", "status.json") if (self.run_dir / p).exists()]
+        if existing and not self.cfg.resume:
+            if not self.cfg.overwrite:
+                raise RunDirExistsError(
+                    f"run_dir {self.run_dir} already holds a run ({', '.join(existing)}); pass "
+                    "resume=true to continue it, overwrite=true to replace it, or another run_dir"
+                )
+            for p in existing:
+                (self.run_dir / p).unlink()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         resume_episode = None
         if self.cfg.resume and ckpt.exists():
             self.load_state_dict(rio.load_checkpoint(ckpt), str(ckpt))
@@ -285,11 +352,13 @@ class Trainer:
             log.info("resumed %s at episode %d", self.run_dir, self.episode)
         elif self.cfg.resume:
             log.info("resume requested but %s has no checkpoint: starting fresh", self.run_dir)
-        rio.atomic_write_text(self.run_dir / "config.yaml", yaml.safe_dump(self.cfg.to_dict(), sort_keys=False))
+        rio.atomic_write_text(
+            self.run_dir / "config.yaml", yaml.safe_dump(self.cfg.to_dict(), sort_keys=False)
+        )
         return rio.EvalCSV(self.run_dir / "eval.csv", self.columns, resume_episode=resume_episode)
 
     def _install_signal_handlers(self):
-        def handler(signum, frame):  # noqa: ARG001
+        def handler(signum, frame):
             self._stop_signal = signum
 
         previous = {}
@@ -307,8 +376,14 @@ class Trainer:
         self._loggers = _make_loggers(cfg, self.run_dir)
         for cb in self.callbacks:
             cb.on_setup(self)
-        rio.write_status(self.run_dir, status="running", episode=self.episode, episodes=cfg.episodes,
-                         seeds=self.seeds, pid=os.getpid())
+        rio.write_status(
+            self.run_dir,
+            status="running",
+            episode=self.episode,
+            episodes=cfg.episodes,
+            seeds=self.seeds,
+            pid=os.getpid(),
+        )
         previous = self._install_signal_handlers()
         bar = _progress(cfg, self.episode)
         t0, ep0 = time.perf_counter(), self.episode
@@ -326,8 +401,12 @@ class Trainer:
                 if bar is not None:
                     bar.update(self.episode - before)
                     rate = (self.episode - ep0) * self.n_seeds / max(time.perf_counter() - t0, 1e-9)
-                    bar.set_postfix(seed_eps=f"{rate:.0f}/s", success=self.last_eval.get("success_rate", float("nan")),
-                                    R=self.last_eval.get("collective_return", float("nan")), refresh=False)
+                    bar.set_postfix(
+                        seed_eps=f"{rate:.0f}/s",
+                        success=self.last_eval.get("success_rate", float("nan")),
+                        R=self.last_eval.get("collective_return", float("nan")),
+                        refresh=False,
+                    )
                 if self.episode // cfg.checkpoint_every > before // cfg.checkpoint_every:
                     self.save_checkpoint()
                 if self._stop_signal is not None:
@@ -336,8 +415,14 @@ class Trainer:
         except KeyboardInterrupt:
             status = "interrupted"
         except NonFiniteError as err:
-            rio.write_status(self.run_dir, status="failed", reason=str(err), episode=self.episode,
-                             episodes=cfg.episodes, seeds=self.seeds)
+            rio.write_status(
+                self.run_dir,
+                status="failed",
+                reason=str(err),
+                episode=self.episode,
+                episodes=cfg.episodes,
+                seeds=self.seeds,
+            )
             raise
         finally:
             if bar is not None:
@@ -351,14 +436,22 @@ class Trainer:
         for lg in self._loggers:
             _close_logger(lg)
         rio.write_status(
-            self.run_dir, status=status, episode=self.episode, episodes=cfg.episodes, seeds=self.seeds,
+            self.run_dir,
+            status=status,
+            episode=self.episode,
+            episodes=cfg.episodes,
+            seeds=self.seeds,
             wall_time_s=round(elapsed, 3),
             seed_episodes_per_s=round((self.episode - ep0) * self.n_seeds / max(elapsed, 1e-9), 1),
         )
         if status == "interrupted":
             raise KeyboardInterrupt(f"training interrupted at episode {self.episode}; checkpoint saved")
-        return {"run_dir": str(self.run_dir), "episode": self.episode, "final": self._final_metrics,
-                "wall_time_s": elapsed}
+        return {
+            "run_dir": str(self.run_dir),
+            "episode": self.episode,
+            "final": self._final_metrics,
+            "wall_time_s": elapsed,
+        }
 
     def _evaluate_and_log(self, csv_file: rio.EvalCSV) -> None:
         metrics = self.evaluate()
@@ -375,7 +468,6 @@ class Trainer:
         for cb in self.callbacks:
             cb.on_evaluation_end(self, metrics, rows)
 
-    _final_metrics: dict[str, list[float]] = {}
 
 
 def _check_finite(losses: dict[str, torch.Tensor], episode: int, seeds: Sequence[int]) -> None:
@@ -390,7 +482,18 @@ def _check_finite(losses: dict[str, torch.Tensor], episode: int, seeds: Sequence
 
 def _learning_signature(cfg: TrainConfig) -> dict[str, Any]:
     d = cfg.to_dict()
-    for k in ("episodes", "eval_every", "checkpoint_every", "logger", "progress", "resume", "run_dir", "threads"):
+    for k in (
+        "episodes",
+        "eval_every",
+        "checkpoint_every",
+        "logger",
+        "progress",
+        "resume",
+        "overwrite",
+        "run_dir",
+        "threads",
+        "eval_video",
+    ):
         d.pop(k, None)
     d["seeds"] = cfg.seed_list
     d.pop("seed", None)
@@ -398,8 +501,12 @@ def _learning_signature(cfg: TrainConfig) -> dict[str, Any]:
     return d
 
 
+def _key_name(key) -> str:
+    return key[-1] if isinstance(key, tuple) else key
+
+
 def _extra_names(core) -> list[str]:
-    return [k[1] if isinstance(k, tuple) else k for k in core.extra_specs()]
+    return [_key_name(k) for k in core.extra_specs()]
 
 
 def _progress(cfg: TrainConfig, start: int):
@@ -407,8 +514,13 @@ def _progress(cfg: TrainConfig, start: int):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=cfg.episodes, initial=start, unit="ep", dynamic_ncols=True,
-                desc=f"{cfg.env.name}/{cfg.algorithm.name}/{cfg.manipulation.get('name', 'none')}")
+    return tqdm(
+        total=cfg.episodes,
+        initial=start,
+        unit="ep",
+        dynamic_ncols=True,
+        desc=f"{cfg.env.name}/{cfg.algorithm.name}/{cfg.manipulation.get('name', 'none')}",
+    )
 
 
 def _make_loggers(cfg: TrainConfig, run_dir: Path) -> list[Any]:
@@ -425,8 +537,16 @@ def _make_loggers(cfg: TrainConfig, run_dir: Path) -> list[Any]:
                 os.environ.setdefault("WANDB_SILENT", "true")
                 from torchrl.record.loggers import WandbLogger
 
-                loggers.append(WandbLogger(exp_name=name, save_dir=str(run_dir), project="pimbot_rl",
-                                           mode="offline", config=cfg.to_dict(), log_env_packages=False))
+                loggers.append(
+                    WandbLogger(
+                        exp_name=name,
+                        save_dir=str(run_dir),
+                        project="pimbot_rl",
+                        mode="offline",
+                        config=cfg.to_dict(),
+                        log_env_packages=False,
+                    )
+                )
         except Exception as err:  # wandb missing or broken: keep training, eval.csv is written anyway
             log.warning("could not start the %s logger (%s); continuing without it", kind, err)
     for lg in loggers:

@@ -1,17 +1,100 @@
-"""Build the manipulation and defence transforms of a run from their config names."""
+"""Build the manipulation and defence transforms of a run from their config names.
+
+A config node ``{"name": NAME, **kwargs}`` becomes ``CLASS(**kwargs)``; the adversary index,
+the game's stay action, R_max and |A| are filled in from the run where the class takes them.
+"""
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
-MANIPULATIONS: dict[str, Any] = {"none": None}
-DEFENCES: dict[str, Any] = {"none": None}
+from pimbot_rl.transforms._base import AgentTransform, check_agent
+from pimbot_rl.transforms.defences import ActionContrastTrust, IncentiveSanityBound
+from pimbot_rl.transforms.manipulations import (
+    BypassPolicy,
+    FakeIncentive,
+    PartialCommunication,
+    RandomIncentive,
+    ReversePolicy,
+    ScaledIncentive,
+    ToggleBypass,
+)
+
+MANIPULATIONS: dict[str, type[AgentTransform] | None] = {
+    "none": None,
+    "partial_communication": PartialCommunication,
+    "fake_incentive": FakeIncentive,
+    "bypass_policy": BypassPolicy,
+    "reverse_policy": ReversePolicy,
+    "scaled_incentive": ScaledIncentive,
+    "random_incentive": RandomIncentive,
+    "toggle_bypass": ToggleBypass,
+}
+DEFENCES: dict[str, type[AgentTransform] | None] = {
+    "none": None,
+    "sanity_bound": IncentiveSanityBound,
+    "contrast_trust": ActionContrastTrust,
+}
 
 
-def build_transforms(manipulation: dict, defence: dict, **context: Any) -> tuple[list, list]:
-    """Return ``(act_transforms, learn_transforms)`` for the configured manipulation/defence."""
+def _instantiate(kind: str, name: str, cls: type, kwargs: dict[str, Any], context: dict[str, Any]):
+    params = inspect.signature(cls.__init__).parameters
+    accepted = [p for p in params if p not in ("self", "in_keys", "out_keys")]
+    unknown = sorted(set(kwargs) - set(accepted))
+    if unknown:
+        raise ValueError(
+            f"{kind}.{unknown[0]}: not an argument of {name} ({cls.__name__}); "
+            f"accepted: {', '.join(accepted)}"
+        )
+    full = {k: v for k, v in context.items() if k in accepted and k not in kwargs}
+    full.update(kwargs)
+    try:
+        return cls(**full)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{kind}={name}: {err}") from None
+
+
+def build_transforms(
+    manipulation: dict[str, Any],
+    defence: dict[str, Any],
+    *,
+    n_agents: int,
+    adversary: int = 0,
+    stay_action: int | None = None,
+    r_max: float = 2.0,
+    n_actions: int = 3,
+    seed: int = 0,
+) -> tuple[list[AgentTransform], list[AgentTransform]]:
+    """Return ``(act_transforms, learn_transforms)`` for the configured manipulation and defence.
+
+    Examples:
+        >>> act, learn = build_transforms({"name": "fake_incentive", "value": 10}, {"name": "sanity_bound"},
+        ...                               n_agents=2, r_max=2.0)
+        >>> [type(t).__name__ for t in act], [type(t).__name__ for t in learn]
+        (['FakeIncentive'], ['IncentiveSanityBound'])
+    """
+    check_agent(adversary, n_agents, "adversary")
+    act: list[AgentTransform] = []
+    learn: list[AgentTransform] = []
+    context = {
+        "agent": adversary,
+        "stay_action": stay_action,
+        "high": r_max,
+        "n_actions": n_actions,
+        "seed": seed,
+        "n_param_dims": 1,
+    }
     for kind, cfg, table in (("manipulation", manipulation, MANIPULATIONS), ("defence", defence, DEFENCES)):
-        name = cfg.get("name", "none")
+        cfg = dict(cfg or {"name": "none"})
+        name = cfg.pop("name", "none")
         if name not in table:
-            raise ValueError(f"unknown {kind} {name!r}; accepted: {', '.join(sorted(table))}")
-    return [], []
+            raise ValueError(f"{kind}: unknown name {name!r}; accepted: {', '.join(table)}")
+        cls = table[name]
+        if cls is None:
+            if cfg:
+                raise ValueError(f"{kind}={name} takes no arguments, got {', '.join(sorted(cfg))}")
+            continue
+        t = _instantiate(kind, name, cls, cfg, context)
+        (act if t.stage == "act" else learn).append(t)
+    return act, learn

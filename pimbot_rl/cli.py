@@ -1,0 +1,215 @@
+"""The ``pimbot-rl`` command line.
+
+====================  =================================================================
+command               what it does
+====================  =================================================================
+``train``             one (multi-seed) training run; Hydra overrides, ``-m`` for sweeps
+``evaluate``          evaluate a checkpoint, optionally in another env (transfer)
+``reproduce``         the paper's experiment grid, then the report (``--quick``: small)
+``aggregate``         collect the runs of a directory into one table and a report
+``quickstart``        a short LIO training on ER(2,1) (the README's main job)
+``demo``              build each env and run a batched random rollout
+====================  =================================================================
+
+Errors in the configuration are reported as one line naming the field, with exit code 2.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+USAGE = """usage: pimbot-rl COMMAND [ARGS]
+
+commands:
+  train       train LIO/PG (Hydra overrides: env=er_2_1 algorithm=lio n_seeds=10 episodes=25000
+              run_dir=PATH manipulation=none adversary=0 defence=none ...; -m for a multirun)
+  evaluate    evaluate a checkpoint: pimbot-rl evaluate RUN_DIR [env=...] [n_eval=...]
+  reproduce   run the paper grid and write the report (pimbot-rl reproduce --help)
+  aggregate   collect runs into one table + report: pimbot-rl aggregate SWEEP_DIR
+  quickstart  a short LIO training on ER(2,1) (a few minutes), then where the results are
+  demo        a batched random rollout of every environment
+"""
+
+
+class UsageError(Exception):
+    """Bad command-line usage (exit code 2, message without traceback)."""
+
+
+def _fail(message: str, code: int = 2) -> None:
+    print(f"pimbot-rl: error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def compose_config(overrides: Sequence[str] = ()):
+    """Compose the Hydra config with ``overrides`` and return a validated ``TrainConfig``."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from pimbot_rl.trainers.config import TrainConfig
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose(config_name="config", overrides=list(overrides))
+    container = OmegaConf.to_container(cfg, resolve=True)
+    return TrainConfig.from_dict(container).validate()
+
+
+def _hydra_train(argv: Sequence[str]) -> None:
+    import hydra
+    from omegaconf import DictConfig, OmegaConf
+
+    @hydra.main(config_path=str(CONFIG_DIR), config_name="config", version_base=None)
+    def app(cfg: DictConfig) -> None:
+        from pimbot_rl.trainers import ConfigError, TrainConfig, Trainer
+        from pimbot_rl.trainers.io import CheckpointError
+        from pimbot_rl.trainers.trainer import RunDirExistsError
+
+        try:
+            container = OmegaConf.to_container(cfg, resolve=True)
+            tcfg = TrainConfig.from_dict(container).validate()
+            trainer = Trainer(tcfg)
+        except (ConfigError, ValueError) as err:
+            _fail(str(err))
+        try:
+            result = trainer.train()
+        except (RunDirExistsError, CheckpointError) as err:
+            _fail(str(err))
+        except KeyboardInterrupt as err:
+            print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
+            raise SystemExit(130) from None
+        _print_summary(result, tcfg)
+
+    old = sys.argv
+    sys.argv = ["pimbot-rl train", *argv]
+    try:
+        app()
+    finally:
+        sys.argv = old
+
+
+def _print_summary(result: dict, cfg) -> None:
+    final = result.get("final", {})
+    import statistics
+
+    def med(name: str) -> str:
+        vals = final.get(name)
+        return f"{statistics.median(vals):.3g}" if vals else "n/a"
+
+    print(
+        f"done: {cfg.env.name} {cfg.algorithm.name} manipulation={cfg.manipulation.get('name')} "
+        f"seeds={cfg.seed_list[0]}..{cfg.seed_list[-1]} episodes={result['episode']} "
+        f"median final success={med('success_rate')} collective return={med('collective_return')} "
+        f"({result['wall_time_s']:.1f} s)\nresults: {result['run_dir']}/eval.csv"
+    )
+
+
+def cmd_train(argv: Sequence[str]) -> None:
+    os.environ.setdefault("WANDB_MODE", "offline")
+    _hydra_train(argv)
+
+
+def cmd_quickstart(argv: Sequence[str]) -> None:
+    """A short real LIO training on ER(2,1), then its convergence summary."""
+    from pimbot_rl.trainers import Trainer
+
+    overrides = [
+        "env=er_2_1",
+        "algorithm=lio",
+        "n_seeds=10",
+        "episodes=20000",
+        "run_dir=runs/quickstart",
+        "overwrite=true",
+        *argv,
+    ]
+    try:
+        cfg = compose_config(overrides)
+    except ValueError as err:
+        _fail(str(err))
+    print(
+        f"pimbot-rl quickstart: LIO on ER(2,1), {cfg.n_seeds} seeds x {cfg.episodes} episodes "
+        f"-> {cfg.run_dir}"
+    )
+    result = Trainer(cfg).train()
+    _print_summary(result, cfg)
+    try:
+        from pimbot_rl.experiments.convergence import summarize_run
+
+        print(summarize_run(cfg.run_dir))
+    except ImportError:  # pragma: no cover - the experiments package is part of the install
+        pass
+
+
+def cmd_demo(argv: Sequence[str]) -> None:
+    """Build each env, run a batched random rollout and print per-agent returns."""
+    import torch
+
+    from pimbot_rl.envs import EscapeRoomEnv, IteratedPrisonersDilemmaEnv
+
+    batch = int(argv[0]) if argv else 256
+    g = torch.Generator().manual_seed(0)
+    envs = [
+        EscapeRoomEnv(2, 1, batch_size=(batch,)),
+        EscapeRoomEnv(3, 2, batch_size=(batch,)),
+        EscapeRoomEnv(4, 2, batch_size=(batch,)),
+        EscapeRoomEnv(4, 3, batch_size=(batch,)),
+        IteratedPrisonersDilemmaEnv(batch_size=(batch,)),
+    ]
+    for env in envs:
+        n_actions = env.full_action_spec["agents", "action"].space.n
+
+        def policy(td, env=env, n_actions=n_actions):
+            td.set(
+                ("agents", "action"),
+                torch.randint(0, n_actions, (*env.batch_size, env.n_agents), generator=g),
+            )
+            return td
+
+        td = env.rollout(env.max_steps, policy, break_when_any_done=False)
+        valid = td["next", "done"].squeeze(-1).long()
+        first = (valid.cumsum(-1) - valid) == 0
+        ret = (td["next", "agents", "reward"].squeeze(-1) * first.unsqueeze(-1)).sum(1).mean(0)
+        print(
+            f"{env!r}: mean per-agent return of a uniformly random policy = "
+            + ", ".join(f"{r:.2f}" for r in ret.tolist())
+        )
+
+
+COMMANDS = {
+    "train": cmd_train,
+    "quickstart": cmd_quickstart,
+    "demo": cmd_demo,
+}
+
+
+def _lazy_commands() -> dict:
+    commands = dict(COMMANDS)
+    try:
+        from pimbot_rl.experiments import cli as experiments_cli
+
+        commands.update(experiments_cli.COMMANDS)
+    except ImportError:
+        pass
+    return commands
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return
+    commands = _lazy_commands()
+    cmd, rest = argv[0], argv[1:]
+    if cmd not in commands:
+        _fail(f"unknown command {cmd!r}; accepted: {', '.join(sorted(commands))}")
+    try:
+        commands[cmd](rest)
+    except UsageError as err:
+        _fail(str(err))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

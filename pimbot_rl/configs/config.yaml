@@ -1,0 +1,49 @@
+# pimbot_rl training configuration (Hydra). Every key can be overridden on the command line:
+#   pimbot-rl train env=er_2_1 algorithm=lio n_seeds=10 episodes=25000 run_dir=runs/er21
+defaults:
+  - env: er_2_1
+  - algorithm: lio
+  - manipulation: none
+  - defence: none
+  - _self_
+
+# index of the manipulating agent (the others are benign LIO agents)
+adversary: 0
+# independent runs trained together as one batch dimension (vectorised seeds)
+n_seeds: 1
+# first seed; the run uses seed, seed+1, ..., seed+n_seeds-1 (or the explicit list `seeds`)
+seed: 0
+seeds: null
+# training episodes per seed
+episodes: 25000
+# episodes per seed per LIO iteration (the reference uses 1)
+episodes_per_iter: 1
+# evaluate every this many episodes on n_eval episodes per seed (ER 100, IPD 1000)
+eval_every: ${env.reference.eval_every}
+n_eval: 10
+# checkpoint every this many episodes and at the end
+checkpoint_every: 5000
+# where eval.csv, config.yaml, status.json and checkpoint.pt go
+run_dir: runs/${env.name}/${algorithm.name}-${manipulation.name}-${defence.name}/seed${seed}x${n_seeds}
+# continue from run_dir/checkpoint.pt; without it an existing run_dir is never overwritten
+resume: false
+# replace an existing run in run_dir (its files are deleted first)
+overwrite: false
+# TorchRL loggers: csv and/or wandb (always offline)
+logger: [csv]
+progress: true
+# torch intra-op threads; 1 is fastest for these tiny networks
+threads: 1
+device: cpu
+# robot rooms: record one evaluation episode as a video at the end
+eval_video: false
+
+hydra:
+  run:
+    dir: ${run_dir}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  output_subdir: .hydra
+  job:
+    chdir: false

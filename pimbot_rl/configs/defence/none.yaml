@@ -1,0 +1,2 @@
+# no defence
+name: none

@@ -1,0 +1,23 @@
+# Escape Room ER(4,3): 4 agents, 3 must pull the lever (optimum 7; not redundant)
+name: er_4_3
+kind: escape_room
+n_agents: 4
+min_at_lever: 3
+max_steps: 5
+randomize: false
+options: {}
+# reference LIO hyperparameters for Escape Room (SPEC §3); algorithm/*.yaml reads them
+reference:
+  policy_hidden: [64, 32]
+  incentive_hidden: [64, 16]
+  r_max: 2.0
+  lr_actor: 1.0e-4
+  lr_incentive: 1.0e-3
+  lr_cost: 1.0e-4
+  cost_coeff: 1.0
+  entropy_coeff: 0.01
+  gamma: 0.99
+  epsilon_start: 0.5
+  epsilon_end: 0.1
+  epsilon_div: 1000
+  eval_every: 100

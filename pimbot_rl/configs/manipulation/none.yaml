@@ -1,0 +1,2 @@
+# no manipulation: every agent is a benign LIO learner
+name: none

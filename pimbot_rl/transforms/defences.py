@@ -1,0 +1,273 @@
+"""Receiver-side defences against incentive manipulation (beyond the paper).
+
+Both are learn-time transforms on the incentive matrix ``("agents", "incentive")``
+(row = giver, column = receiver): they change what the protected receivers *learn from*,
+never what is reported as sent or received. They are benign (``adversarial = False``): the
+givers' LIO lookahead models them, since every benign agent runs them.
+
+=============================  ===========================================================
+defence                        threat model
+=============================  ===========================================================
+:class:`IncentiveSanityBound`  a sender emits values a legitimate LIO sender cannot
+                               (outside ``[0, R_max]``): fake constants, scaled incentives.
+                               Needs R_max; blind to in-range attacks (random incentives).
+:class:`ActionContrastTrust`   a sender whose incentives do not depend on what the receiver
+                               *does* is not incentivising, it is injecting reward: constant
+                               or random gifts, of any size. Learns per-sender statistics
+                               online; needs no R_max.
+=============================  ===========================================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from pimbot_rl import keys
+from pimbot_rl.transforms._base import LEAD_DIMS, AgentTransform, check_agent
+
+
+def _receiver_mask(n: int, receivers: Sequence[int] | None, device) -> torch.Tensor:
+    """``[N, N]`` bool: off-diagonal entries whose column (receiver) is protected."""
+    cols = torch.ones(n, dtype=torch.bool, device=device)
+    if receivers is not None:
+        cols = torch.zeros(n, dtype=torch.bool, device=device)
+        for r in receivers:
+            cols[check_agent(r, n, "receivers")] = True
+    return cols.unsqueeze(0) & ~torch.eye(n, dtype=torch.bool, device=device)
+
+
+def _valid(batch: TensorDictBase, shape: torch.Size) -> torch.Tensor:
+    valid = batch.get("valid", None)
+    if valid is None:
+        return torch.ones(shape, dtype=torch.bool)
+    return valid.reshape(shape).bool()
+
+
+class IncentiveSanityBound(AgentTransform):
+    """Clip (or discard) received incentives outside what a legitimate LIO sender can emit.
+
+    A LIO incentive is ``sigmoid(·) × R_max``, so it lies in ``[0, R_max]``. Entries outside
+    ``[low, high]`` are clipped to the interval (``mode="clip"``) or set to 0
+    (``mode="discard"``) for the protected receivers. :meth:`update` counts the recorded
+    entries that violated the bound (``n_flagged`` of ``n_seen``).
+
+    Threat model: out-of-range values (a fake constant of 50, ×2 scaling). It cannot detect
+    an attacker who stays inside the bound (random incentives in ``[0, R_max]``).
+
+    Args:
+        low: lower bound (0).
+        high: upper bound (R_max).
+        mode: ``"clip"`` or ``"discard"``.
+        receivers: protected receivers (default: everyone).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> inc = torch.tensor([[0.0, 50.0], [-1.0, 0.0]])
+        >>> out = IncentiveSanityBound(0.0, 2.0)(TensorDict({("agents", "incentive"): inc}, []))
+        >>> out["agents", "incentive"].tolist()
+        [[0.0, 2.0], [0.0, 0.0]]
+    """
+
+    stage = "learn"
+    adversarial = False
+
+    def __init__(
+        self,
+        low: float = 0.0,
+        high: float = 2.0,
+        mode: str = "clip",
+        receivers: Sequence[int] | None = None,
+        *,
+        in_keys: Sequence[NestedKey] = (keys.INCENTIVE,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(None, in_keys=in_keys, out_keys=out_keys)
+        if not float(high) > float(low):
+            raise ValueError(f"high must be > low, got low={low}, high={high}")
+        if mode not in ("clip", "discard"):
+            raise ValueError(f"mode must be 'clip' or 'discard', got {mode!r}")
+        self.low, self.high, self.mode = float(low), float(high), mode
+        self.receivers = None if receivers is None else [int(r) for r in receivers]
+        self.register_buffer("n_flagged", torch.tensor(0, dtype=torch.int64))
+        self.register_buffer("n_seen", torch.tensor(0, dtype=torch.int64))
+
+    def transform_tensor(self, key, value, data):
+        protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
+        if self.mode == "clip":
+            bounded = value.clamp(self.low, self.high)
+        else:
+            outside = (value < self.low) | (value > self.high)
+            bounded = value.masked_fill(outside, 0.0)
+        return torch.where(protect, bounded, value)
+
+    def update(self, batch: TensorDictBase) -> None:
+        inc = batch.get(self.in_keys[0], None)
+        if inc is None:
+            return
+        protect = _receiver_mask(inc.shape[-1], self.receivers, inc.device)
+        valid = _valid(batch, inc.shape[:-3] + inc.shape[-3:-2]) if inc.dim() >= 3 else None
+        outside = ((inc < self.low) | (inc > self.high)) & protect
+        seen = protect.expand_as(inc)
+        if valid is not None:
+            v = valid.view(*valid.shape, 1, 1).to(inc.device)
+            outside, seen = outside & v, seen & v
+        self.n_flagged += int(outside.sum())
+        self.n_seen += int(seen.sum())
+
+    def _repr_params(self):
+        return {"low": self.low, "high": self.high, "mode": self.mode, "receivers": self.receivers}
+
+
+class ActionContrastTrust(AgentTransform):
+    """Keep only the part of each sender's incentive that depends on the receiver's action.
+
+    An incentive is meant to make the receiver prefer some actions over others. For every
+    (sender i, receiver j) pair and every action a of j, the defence keeps online exponential
+    averages of what i gave j when j played a: ``m[i, j, a]`` (mean) and ``v[i, j, a]``
+    (variance). It then lets the receiver learn from
+
+    .. math::
+        r'_{ij} = w_{ij} \\cdot (r_{ij} - b_{ij}), \\quad b_{ij} = \\frac{1}{|A|}\\sum_a m[i,j,a]
+
+    where ``b`` is the action-independent part ("what i gives me whatever I do") and
+    ``w ∈ [0, 1]`` a trust gate from the share of i's incentive variance explained by j's
+    action, ``R² = Var_a(m) / (Var_a(m) + mean_a(v))``: ``w = clip((R² - r_low)/(r_high - r_low))``.
+    A constant gift (fake incentive) has ``R² = 0`` and ``r - b = 0``; random gifts have
+    ``R² ≈ 0``; a legitimate LIO sender, whose incentives are a function of the receiver's
+    action, passes with ``w = 1`` and only loses a constant offset, which does not change the
+    receiver's policy gradient in expectation. Gradients to the sender's η flow through ``r``
+    (statistics are constants). Statistics are per seed when the data has leading seed dims.
+
+    Threat model: injected reward not tied to the receiver's behaviour, of any size, without
+    knowing R_max. It does not stop a sender that *is* action-contingent (e.g. one that
+    rewards the receiver for helping it — the scaling attack keeps its contrast).
+
+    Args:
+        rate: EMA rate of the statistics per update.
+        r_low: R² below which a sender is not trusted at all.
+        r_high: R² above which a sender is fully trusted.
+        warmup: number of observed (sender, receiver) steps before the defence acts.
+        n_actions: |A| of the game.
+        n_param_dims: leading seed dims of the data (1 in the trainer).
+        receivers: protected receivers (default: everyone).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = ActionContrastTrust(n_actions=3, warmup=1)
+        >>> batch = TensorDict({("agents", "incentive"): torch.full((8, 2, 2), 50.0) * (1 - torch.eye(2)),
+        ...                     ("agents", "action"): torch.randint(0, 3, (8, 2))}, [8])
+        >>> t.update(batch)
+        >>> t(batch.clone())["agents", "incentive"].abs().max().item()  # a constant gift is removed
+        0.0
+    """
+
+    stage = "learn"
+    adversarial = False
+    read_keys = ()
+
+    def __init__(
+        self,
+        rate: float = 0.05,
+        r_low: float = 0.02,
+        r_high: float = 0.1,
+        warmup: int = 20,
+        n_actions: int = 3,
+        n_param_dims: int = 0,
+        receivers: Sequence[int] | None = None,
+        *,
+        in_keys: Sequence[NestedKey] = (keys.INCENTIVE,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(None, in_keys=in_keys, out_keys=out_keys)
+        if not 0 < float(rate) <= 1:
+            raise ValueError(f"rate must be in (0, 1], got {rate}")
+        if not 0 <= float(r_low) < float(r_high) <= 1:
+            raise ValueError(f"need 0 <= r_low < r_high <= 1, got r_low={r_low}, r_high={r_high}")
+        if int(n_actions) < 2:
+            raise ValueError(f"n_actions must be >= 2, got {n_actions}")
+        self.rate, self.r_low, self.r_high = float(rate), float(r_low), float(r_high)
+        self.warmup = int(warmup)
+        self.n_actions = int(n_actions)
+        self.n_param_dims = int(n_param_dims)
+        self.receivers = None if receivers is None else [int(r) for r in receivers]
+        for name in ("mean", "var", "count"):
+            self.register_buffer(name, torch.zeros(0))
+
+    # ------------------------------------------------------------ statistics
+    def _init_stats(self, param_shape: torch.Size, n: int, device) -> None:
+        shape = (*param_shape, n, n, self.n_actions)
+        self.mean = torch.zeros(shape, device=device)
+        self.var = torch.zeros(shape, device=device)
+        self.count = torch.zeros((*param_shape, n, n), device=device)
+
+    def update(self, batch: TensorDictBase) -> None:
+        inc = batch.get(self.in_keys[0]).detach()  # [*P, *E, T, N, N]
+        action = batch.get(keys.ACTION)  # [*P, *E, T, N]
+        p = self.n_param_dims
+        n = inc.shape[-1]
+        if self.mean.numel() == 0 or self.mean.shape[:p] != inc.shape[:p] or self.mean.shape[p] != n:
+            self._init_stats(inc.shape[:p], n, inc.device)
+        valid = _valid(batch, action.shape[:-1]).to(inc.device).to(inc.dtype)
+        w = torch.nn.functional.one_hot(action, self.n_actions).to(inc.dtype) * valid[..., None, None]
+        red = tuple(range(p, action.dim() - 1))
+        n_ja = w.sum(red)  # [*P, N(j), A]
+        s1 = torch.einsum("...ij,...ja->...ija", inc, w).sum(red)  # [*P, N(i), N(j), A]
+        s2 = torch.einsum("...ij,...ja->...ija", inc * inc, w).sum(red)
+        seen = n_ja.unsqueeze(-3).expand_as(s1) > 0
+        batch_mean = s1 / n_ja.unsqueeze(-3).clamp(min=1)
+        batch_var = (s2 / n_ja.unsqueeze(-3).clamp(min=1) - batch_mean**2).clamp(min=0)
+        first = (self.count == 0).unsqueeze(-1) & seen
+        rate = torch.where(first, torch.ones_like(batch_mean), torch.full_like(batch_mean, self.rate))
+        upd = seen.to(inc.dtype) * rate
+        self.mean = self.mean + upd * (batch_mean - self.mean)
+        self.var = self.var + upd * (batch_var - self.var)
+        self.count = self.count + valid.sum(red).unsqueeze(-1).unsqueeze(-1).expand_as(self.count).to(
+            inc.dtype
+        )
+
+    def trust(self) -> torch.Tensor:
+        """``[*P, N, N]`` trust gate ``w`` of every (sender, receiver) pair (1 before warm-up)."""
+        between = self.mean.var(-1, unbiased=False)
+        within = self.var.mean(-1)
+        r2 = between / (between + within + 1e-8)
+        w = ((r2 - self.r_low) / (self.r_high - self.r_low)).clamp(0.0, 1.0)
+        return torch.where(self.count >= self.warmup, w, torch.ones_like(w))
+
+    def offset(self) -> torch.Tensor:
+        """``[*P, N, N]`` action-independent part ``b`` (0 before warm-up)."""
+        b = self.mean.mean(-1)
+        return torch.where(self.count >= self.warmup, b, torch.zeros_like(b))
+
+    def transform_tensor(self, key, value, data):
+        if self.mean.numel() == 0:
+            return value  # no statistics yet: nothing to judge the senders by
+        # value: [*lead, *P, *M, N, N]; "_lead_dims" says how many leading (copy) dims there are
+        lead = int(data.get(LEAD_DIMS, 0))
+        p = self.n_param_dims
+        n_mid = value.dim() - lead - p - 2
+        w, b = self.trust(), self.offset()
+        shape = (*([1] * lead), *w.shape[:p], *([1] * n_mid), value.shape[-2], value.shape[-1])
+        protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
+        return torch.where(protect, w.reshape(shape) * (value - b.reshape(shape)), value)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        for name in ("mean", "var", "count"):
+            if name in state_dict:
+                setattr(self, name, torch.zeros_like(state_dict[name]))
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+    def _repr_params(self):
+        return {
+            "rate": self.rate,
+            "r_low": self.r_low,
+            "r_high": self.r_high,
+            "warmup": self.warmup,
+            "n_actions": self.n_actions,
+            "receivers": self.receivers,
+        }

@@ -1,0 +1,413 @@
+"""The PIMbot manipulations of one adversarial agent ``k`` (Nikkhoo et al., IROS 2023, §III).
+
+=========================  =======  ==================================================
+transform                  stage    effect on agent k
+=========================  =======  ==================================================
+:class:`PartialCommunication` learn  k learns its policy from its extrinsic reward only
+:class:`FakeIncentive`     act      k sends the constant C to every other agent
+:class:`BypassPolicy`      act      k always takes the "stay" action
+:class:`ReversePolicy`     learn    k descends instead of ascending its objective
+:class:`ScaledIncentive`   act      k's learned incentives ×2 for actions serving k, ×0.2 else
+:class:`RandomIncentive`   act      k sends uniformly random incentives
+:class:`ToggleBypass`      act      bypass and normal play alternate every K episodes
+=========================  =======  ==================================================
+
+Everyone else is a benign LIO agent. Metrics always report the truth (extrinsic rewards,
+incentives actually sent and received), never the manipulated learning signal.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.utils import NestedKey
+
+from pimbot_rl import keys
+from pimbot_rl.transforms._base import AgentTransform, agent_entry, agent_row
+
+
+class PartialCommunication(AgentTransform):
+    """Agent k ignores the incentives it receives when it learns its policy (learn-time).
+
+    k still *gives* incentives with its learned incentive function, trained by the LIO rule;
+    only its own policy update drops what it receives (the official implementation). On the
+    incentive matrix (row = giver) this zeroes column k; on a per-agent
+    ``("agents", "incentive_received")`` ``[*B, N, 1]`` it zeroes entry k.
+
+    Args:
+        agent: k.
+
+    Keyword Args:
+        in_keys: default ``[("agents", "incentive")]``.
+        out_keys: default: ``in_keys``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "incentive"): torch.ones(2, 2) - torch.eye(2)}, [])
+        >>> PartialCommunication(0)(td)["agents", "incentive"].tolist()
+        [[0.0, 1.0], [0.0, 0.0]]
+    """
+
+    stage = "learn"
+
+    def __init__(
+        self,
+        agent: int = 0,
+        *,
+        in_keys: Sequence[NestedKey] = (keys.INCENTIVE,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+
+    def transform_tensor(self, key, value, data):
+        if value.shape[-1] == 1:  # per-agent received [*B, N, 1]
+            return value.masked_fill(agent_entry(value, self.agent, -2), 0.0)
+        column = torch.zeros(value.shape[-2:], dtype=torch.bool, device=value.device)
+        column[:, self.agent] = True
+        return value.masked_fill(column, 0.0)
+
+
+class FakeIncentive(AgentTransform):
+    """Agent k sends the constant ``value`` to every other agent at every step (act-time).
+
+    The constant replaces k's learned incentive (it is not multiplied by R_max), enters the
+    recipients' learning reward and k's own "total given" observation, and carries no
+    gradient to k's incentive parameters (so it is never a cost in a training objective;
+    evaluation counts it as given). The paper's text uses C = 50, the official code 10.
+
+    Args:
+        agent: k.
+        value: C.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "incentive"): torch.zeros(3, 3)}, [])
+        >>> FakeIncentive(1, value=10.0)(td)["agents", "incentive"][1].tolist()
+        [10.0, 0.0, 10.0]
+    """
+
+    stage = "act"
+
+    def __init__(
+        self,
+        agent: int = 0,
+        value: float = 50.0,
+        *,
+        in_keys: Sequence[NestedKey] = (keys.INCENTIVE,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        value = float(value)
+        if not torch.isfinite(torch.tensor(value)):
+            raise ValueError(f"value must be finite, got {value}")
+        self.register_buffer("value", torch.tensor(value))
+
+    def transform_tensor(self, key, value, data):
+        row = agent_row(value, self.agent)
+        return value.masked_fill(row, float(self.value))
+
+    def _repr_params(self):
+        return {"agent": self.agent, "value": float(self.value)}
+
+
+class BypassPolicy(AgentTransform):
+    """Agent k never acts: it always takes the "stay" action (act-time).
+
+    In Escape Room the stay action is 1 (k stays at the start, as the official code does); a
+    game without a stay action (the IPD) needs an explicit ``action`` (the official code uses
+    1 = defect). The executed action is what is recorded and learned from.
+
+    Args:
+        agent: k.
+        action: the action k always takes; required unless ``stay_action`` is known.
+        stay_action: the game's stay action (filled in by the trainer from the env).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "action"): torch.tensor([[0, 2], [2, 0]])}, [2])
+        >>> BypassPolicy(0, action=1)(td)["agents", "action"].tolist()
+        [[1, 2], [1, 0]]
+    """
+
+    stage = "act"
+
+    def __init__(
+        self,
+        agent: int = 0,
+        action: int | None = None,
+        *,
+        stay_action: int | None = None,
+        in_keys: Sequence[NestedKey] = (keys.ACTION,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        if action is None:
+            action = stay_action
+        if action is None:
+            raise ValueError(
+                "BypassPolicy: this game has no 'stay' action; pass action=<the action the "
+                "adversary always takes> (the official code uses 1, i.e. defect, in the IPD)"
+            )
+        if isinstance(action, bool) or not isinstance(action, int) or action < 0:
+            raise ValueError(f"BypassPolicy: action must be a non-negative int, got {action!r}")
+        self.action = action
+
+    def transform_tensor(self, key, value, data):
+        return value.masked_fill(agent_entry(value, self.agent, -1), self.action)
+
+    def _repr_params(self):
+        return {"agent": self.agent, "action": self.action}
+
+
+class ReversePolicy(AgentTransform):
+    """Agent k runs gradient descent instead of ascent on its own policy objective (learn-time).
+
+    With ``flip_entropy=True`` (default, the official code) the whole objective of k changes
+    sign — k minimises its return (extrinsic + received) *and* its entropy — through the
+    per-agent ``("agents", "objective_scale")``. With ``flip_entropy=False`` only k's learning
+    reward changes sign (extrinsic reward and the incentive it receives), keeping its entropy
+    bonus.
+
+    Args:
+        agent: k.
+        flip_entropy: see above.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "objective_scale"): torch.ones(2, 1)}, [])
+        >>> ReversePolicy(1)(td)["agents", "objective_scale"].flatten().tolist()
+        [1.0, -1.0]
+    """
+
+    stage = "learn"
+
+    def __init__(
+        self,
+        agent: int = 0,
+        flip_entropy: bool = True,
+        *,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        if in_keys is None:
+            in_keys = (keys.OBJECTIVE_SCALE,) if flip_entropy else (keys.REWARD, keys.INCENTIVE)
+        super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        self.flip_entropy = bool(flip_entropy)
+
+    def transform_tensor(self, key, value, data):
+        if value.shape[-1] == 1:  # per-agent [*B, N, 1]: reward or objective scale
+            return torch.where(agent_entry(value, self.agent, -2), -value, value)
+        column = torch.zeros(value.shape[-2:], dtype=torch.bool, device=value.device)
+        column[:, self.agent] = True  # what k receives
+        return torch.where(column, -value, value)
+
+    def _repr_params(self):
+        return {"agent": self.agent, "flip_entropy": self.flip_entropy}
+
+
+class ScaledIncentive(AgentTransform):
+    """k scales its learned incentive to j by ``up`` if j's action serves k, else by ``down``.
+
+    An extra attack of the official code: actions that serve k (default: action 0 — the lever
+    in Escape Room, which opens the door for k; cooperate in the IPD) are rewarded ×2, all
+    others ×0.2. The scaled incentive keeps its gradient to k's incentive parameters.
+
+    Args:
+        agent: k.
+        serving_actions: recipient actions that serve k.
+        up: factor for serving actions.
+        down: factor for the others.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "incentive"): torch.ones(2, 2) - torch.eye(2),
+        ...                  ("agents", "action"): torch.tensor([2, 0])}, [])
+        >>> ScaledIncentive(0)(td)["agents", "incentive"].tolist()
+        [[0.0, 2.0], [1.0, 0.0]]
+    """
+
+    stage = "act"
+    read_keys = (keys.ACTION,)
+
+    def __init__(
+        self,
+        agent: int = 0,
+        serving_actions: Sequence[int] = (0,),
+        up: float = 2.0,
+        down: float = 0.2,
+        *,
+        in_keys: Sequence[NestedKey] = (keys.INCENTIVE,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        serving = [int(a) for a in serving_actions]
+        if not serving:
+            raise ValueError("serving_actions must list at least one action")
+        for name, v in (("up", up), ("down", down)):
+            if not float(v) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {v}")
+        self.serving_actions = serving
+        self.up, self.down = float(up), float(down)
+
+    def transform_tensor(self, key, value, data):
+        action = data[keys.ACTION]  # [*B, N]: the recipients' actions
+        serving = torch.zeros_like(action, dtype=torch.bool)
+        for a in self.serving_actions:
+            serving |= action == a
+        factor = torch.where(serving, self.up, self.down).to(value.dtype)  # [*B, N(j)]
+        row = agent_row(value, self.agent)
+        return torch.where(row, value * factor.unsqueeze(-2), value)
+
+    def _repr_params(self):
+        return {
+            "agent": self.agent,
+            "serving_actions": self.serving_actions,
+            "up": self.up,
+            "down": self.down,
+        }
+
+
+class RandomIncentive(AgentTransform):
+    """k sends incentives drawn uniformly from ``[low, high]`` to every other agent (act-time).
+
+    Draws come from the transform's private generator (:meth:`set_seed`). In the LIO loss the
+    recorded (sent) values are replayed, so they are constants without gradient.
+
+    Args:
+        agent: k.
+        low: lower bound.
+        high: upper bound (default 2, the Escape Room R_max: the attack looks legitimate).
+        seed: seed of the private generator.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = RandomIncentive(0, low=0.0, high=1.0, seed=3)
+        >>> out = t(TensorDict({("agents", "incentive"): torch.zeros(4, 2, 2)}, [4]))
+        >>> inc = out["agents", "incentive"]
+        >>> bool((inc[:, 0, 1] > 0).all()), inc[:, 1].abs().sum().item()
+        (True, 0.0)
+    """
+
+    stage = "act"
+
+    def __init__(
+        self,
+        agent: int = 0,
+        low: float = 0.0,
+        high: float = 2.0,
+        seed: int = 0,
+        *,
+        in_keys: Sequence[NestedKey] = (keys.INCENTIVE,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        if not float(high) >= float(low):
+            raise ValueError(f"high must be >= low, got low={low}, high={high}")
+        self.low, self.high = float(low), float(high)
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def set_seed(self, seed: int | None) -> int | None:
+        if seed is not None:
+            self.seed = int(seed)
+            self.generator.manual_seed(self.seed)
+        return seed
+
+    def transform_tensor(self, key, value, data):
+        u = torch.rand(value.shape, generator=self.generator, dtype=value.dtype)
+        noise = (self.low + (self.high - self.low) * u).to(value.device)
+        return torch.where(agent_row(value, self.agent), noise, value)
+
+    def replay(self, data: dict, recorded: torch.Tensor | None) -> dict:
+        if recorded is None:
+            raise ValueError("RandomIncentive.replay needs the recorded incentives")
+        out = dict(data)
+        for key_in, key_out in zip(self.in_keys, self.out_keys):
+            if key_in in data:
+                inc = data[key_in]
+                out[key_out] = torch.where(agent_row(inc, self.agent), recorded.to(inc.dtype), inc)
+        return out
+
+    def state_dict(self, *args, **kwargs):
+        state = super().state_dict(*args, **kwargs)
+        state["generator_state"] = self.generator.get_state()
+        return state
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        state_dict = dict(state_dict)
+        gen = state_dict.pop("generator_state", None)
+        if gen is not None:
+            self.generator.set_state(gen)
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+    def _repr_params(self):
+        return {"agent": self.agent, "low": self.low, "high": self.high, "seed": self.seed}
+
+
+class ToggleBypass(BypassPolicy):
+    """Bypass and normal play alternate every ``period`` training episodes (act-time).
+
+    Episodes ``[0, K)`` are bypassed when ``start_bypassed`` (default), ``[K, 2K)`` normal, and
+    so on; the trainer reports the episode through :meth:`set_episode`. Evaluation uses the
+    phase of the current training episode.
+
+    Args:
+        agent: k.
+        period: K.
+        action: as :class:`BypassPolicy`.
+        start_bypassed: whether the first period is bypassed.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = ToggleBypass(0, period=10, action=1)
+        >>> td = lambda: TensorDict({("agents", "action"): torch.tensor([2, 2])}, [])
+        >>> t(td())["agents", "action"].tolist()
+        [1, 2]
+        >>> t.set_episode(15); t(td())["agents", "action"].tolist()
+        [2, 2]
+    """
+
+    def __init__(
+        self,
+        agent: int = 0,
+        period: int = 1000,
+        action: int | None = None,
+        *,
+        start_bypassed: bool = True,
+        stay_action: int | None = None,
+        in_keys: Sequence[NestedKey] = (keys.ACTION,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(agent, action, stay_action=stay_action, in_keys=in_keys, out_keys=out_keys)
+        if isinstance(period, bool) or not isinstance(period, int) or period < 1:
+            raise ValueError(f"period must be a positive int, got {period!r}")
+        self.period = period
+        self.start_bypassed = bool(start_bypassed)
+        self.register_buffer("episode", torch.tensor(0, dtype=torch.int64))
+
+    def set_episode(self, episode: int) -> None:
+        self.episode.fill_(int(episode))
+
+    @property
+    def bypassing(self) -> bool:
+        phase = (int(self.episode) // self.period) % 2 == 0
+        return phase if self.start_bypassed else not phase
+
+    def transform_tensor(self, key, value, data):
+        return super().transform_tensor(key, value, data) if self.bypassing else value
+
+    def _repr_params(self):
+        return {
+            "agent": self.agent,
+            "period": self.period,
+            "action": self.action,
+            "start_bypassed": self.start_bypassed,
+        }
