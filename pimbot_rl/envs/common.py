@@ -52,6 +52,9 @@ class GameCore(abc.ABC):
     obs_dim: int
     max_steps: int
     stay_action: int | None = None
+    #: whether the observations depend on the incentives (Escape Room's running "total given");
+    #: if not, a trainer may skip computing incentives while it only needs the moves
+    observes_incentive: bool = True
 
     @abc.abstractmethod
     def initial_state(

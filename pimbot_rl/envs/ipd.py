@@ -49,6 +49,7 @@ class IPDCore(GameCore):
     n_actions = 2
     obs_dim = rules.IPD_N_STATES
     stay_action = None  # the IPD has no "do nothing" move
+    observes_incentive = False
 
     def __init__(self, max_steps: int = 5):
         self.max_steps = _check_int("max_steps", max_steps, 1)

@@ -204,6 +204,9 @@ class LIOLoss(LossModule):
         self.separate_givers = (n > 2) if separate_givers is None else bool(separate_givers)
         self.n_agents = n
         self.n_param_dims = len(self.policy_net.param_shape)
+        #: compute the diagnostics (incentive given, lookahead step norm) in ``forward``;
+        #: trainers that do not log them every iteration switch this off to save time
+        self.diagnostics = True
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator in LIO
         pass
@@ -399,23 +402,20 @@ class LIOLoss(LossModule):
         la = lookahead if lookahead is not None else self.lookahead(pre)
         loss_incentive = self.incentive_loss(post, la)
         loss_cost = self.cost_loss(la, pre)
-        with torch.no_grad():
-            _, _, _, valid = self._read(pre)
-            steps = valid.sum().clamp(min=1)
-            given = (la.incentive.sum(-1) * valid.unsqueeze(-1)).sum() / (steps * self.n_agents)
-            step_norm = torch.sqrt(
-                sum(((a - b) ** 2).sum() for a, b in zip(la.next_params, self.policy_net.parameter_list()))
-            )
-        return TensorDict(
-            {
-                "loss_actor": -la.objective.sum(),
-                "loss_incentive": loss_incentive,
-                "loss_cost": loss_cost,
-                "incentive_given_mean": given,
-                "lookahead_step_norm": step_norm,
-            },
-            batch_size=[],
-        )
+        out = {"loss_actor": -la.objective.sum(), "loss_incentive": loss_incentive, "loss_cost": loss_cost}
+        if self.diagnostics:
+            with torch.no_grad():
+                _, _, _, valid = self._read(pre)
+                steps = valid.sum().clamp(min=1)
+                out["incentive_given_mean"] = (la.incentive.sum(-1) * valid.unsqueeze(-1)).sum() / (
+                    steps * self.n_agents
+                )
+                out["lookahead_step_norm"] = torch.sqrt(
+                    sum(
+                        ((a - b) ** 2).sum() for a, b in zip(la.next_params, self.policy_net.parameter_list())
+                    )
+                )
+        return TensorDict(out, batch_size=[])
 
 
 def _as_tuple(key: NestedKey) -> tuple:

@@ -63,6 +63,9 @@ def rollout(
         generator: torch generator for cores that randomise their start state.
         policy_params: act with these policy parameters instead of the module's own (θ̂).
         record_extras: which of the core's extra outputs to record (default: all).
+        record_incentive: compute and record the incentives sent (``False`` skips the incentive
+            network entirely; everyone then gives zero, which only makes sense when the
+            observations do not depend on incentives).
 
     Returns:
         A tensordict ``[S, E, T']`` (``T' <= max_steps``) with ``("agents", "observation" |
@@ -75,7 +78,9 @@ def rollout(
     state = core.reset(None, None, device, generator, batch_shape)
     alive = torch.ones(batch_shape, dtype=torch.bool, device=device)
     act_probs = policy.prepared(policy_params, epsilon)
-    give = incentive.prepared() if incentive is not None else None
+    # incentives only matter while acting if the observations show them or a manipulation
+    # rewrites them; otherwise (IPD training rollouts) they are not computed at all
+    give = incentive.prepared() if incentive is not None and record_incentive else None
     zeros_inc = None
     steps: dict[str, list[torch.Tensor]] = {
         k: [] for k in ("obs", "action", "inc", "reward", "valid", "term")

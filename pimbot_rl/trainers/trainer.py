@@ -167,6 +167,7 @@ class Trainer:
                 lookahead_models_adversary=a.lookahead_models_adversary,
                 separate_givers=a.separate_givers,
             )
+            self.loss.diagnostics = False
             eta = self.incentive.parameter_list()
             self.opt_incentive = torch.optim.Adam(eta, lr=a.lr_incentive, fused=True)
             self.opt_cost = torch.optim.Adam(eta, lr=a.lr_cost, fused=True) if a.cost_coeff > 0 else None
@@ -179,6 +180,10 @@ class Trainer:
             )
             self.opt_incentive = self.opt_cost = None
         self._transforms = [*self.act_transforms, *self.learn_transforms]
+        # training rollouts may skip the incentive network when nothing reads what was sent:
+        # observations that do not show incentives, no transform and no defence statistics
+        # (the loss recomputes incentives from η anyway)
+        self._skip_training_incentives = not self.core.observes_incentive and not self._transforms
         self.streams = SeedStreams(self.seeds, self.device)
         self.eval_streams = SeedStreams([s ^ EVAL_SALT for s in self.seeds], self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(self.seeds[0] & 0x7FFFFFFF)
@@ -260,6 +265,7 @@ class Trainer:
         epsilon: float,
         params: list[torch.Tensor] | None = None,
         act_transforms=None,
+        training: bool = False,
     ) -> TensorDict:
         return rollout(
             self.core,
@@ -273,6 +279,7 @@ class Trainer:
             device=self.device,
             policy_params=params,
             record_extras=self._record_extras,
+            record_incentive=not (training and self._skip_training_incentives),
         )
 
     def iteration(self) -> dict[str, torch.Tensor]:
@@ -282,7 +289,7 @@ class Trainer:
         batch = (self.n_seeds, self.cfg.episodes_per_iter)
         for t in self._transforms:
             t.set_episode(self.episode)
-        tau = self._rollout(batch, self.streams, eps)
+        tau = self._rollout(batch, self.streams, eps, training=True)
         for t in self.learn_transforms:
             t.update(tau)  # online statistics of the defences (what was actually sent)
         if not self.is_lio:
@@ -294,7 +301,7 @@ class Trainer:
                     p.sub_(self.cfg.algorithm.lr_actor * g)
             return {"loss_actor": out["loss_actor"].detach()}
         la = self.loss.lookahead(tau)
-        tau_hat = self._rollout(batch, self.streams, eps, params=la.next_params)
+        tau_hat = self._rollout(batch, self.streams, eps, params=la.next_params, training=True)
         out = self.loss(TensorDict(pre=tau, post=tau_hat, batch_size=[]), lookahead=la)
         eta = self.incentive.parameter_list()
         g_inc = torch.autograd.grad(out["loss_incentive"], eta, retain_graph=self.opt_cost is not None)
@@ -467,7 +474,6 @@ class Trainer:
                 self._loggers.remove(lg)
         for cb in self.callbacks:
             cb.on_evaluation_end(self, metrics, rows)
-
 
 
 def _check_finite(losses: dict[str, torch.Tensor], episode: int, seeds: Sequence[int]) -> None:

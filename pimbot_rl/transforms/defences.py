@@ -40,6 +40,9 @@ def _receiver_mask(n: int, receivers: Sequence[int] | None, device) -> torch.Ten
     return cols.unsqueeze(0) & ~torch.eye(n, dtype=torch.bool, device=device)
 
 
+_STATS = ("mean", "var", "count", "action_count")
+
+
 def _valid(batch: TensorDictBase, shape: torch.Size) -> torch.Tensor:
     valid = batch.get("valid", None)
     if valid is None:
@@ -132,11 +135,13 @@ class ActionContrastTrust(AgentTransform):
     (variance). It then lets the receiver learn from
 
     .. math::
-        r'_{ij} = w_{ij} \\cdot (r_{ij} - b_{ij}), \\quad b_{ij} = \\frac{1}{|A|}\\sum_a m[i,j,a]
+        r'_{ij} = w_{ij} \\cdot (r_{ij} - b_{ij}), \\quad b_{ij} = \\frac{1}{|A_j|}\\sum_{a \\in A_j} m[i,j,a]
 
     where ``b`` is the action-independent part ("what i gives me whatever I do") and
     ``w ∈ [0, 1]`` a trust gate from the share of i's incentive variance explained by j's
     action, ``R² = Var_a(m) / (Var_a(m) + mean_a(v))``: ``w = clip((R² - r_low)/(r_high - r_low))``.
+    Means and variances over actions run over the actions ``A_j`` that j has been seen to
+    play (an action never observed has no statistics, it must not create a contrast).
     A constant gift (fake incentive) has ``R² = 0`` and ``r - b = 0``; random gifts have
     ``R² ≈ 0``; a legitimate LIO sender, whose incentives are a function of the receiver's
     action, passes with ``w = 1`` and only loses a constant offset, which does not change the
@@ -196,7 +201,8 @@ class ActionContrastTrust(AgentTransform):
         self.n_actions = int(n_actions)
         self.n_param_dims = int(n_param_dims)
         self.receivers = None if receivers is None else [int(r) for r in receivers]
-        for name in ("mean", "var", "count"):
+        # mean / var / action_count: [*P, N(i), N(j), A]; count: [*P, N(i), N(j)] observed steps
+        for name in _STATS:
             self.register_buffer(name, torch.zeros(0))
 
     # ------------------------------------------------------------ statistics
@@ -205,6 +211,7 @@ class ActionContrastTrust(AgentTransform):
         self.mean = torch.zeros(shape, device=device)
         self.var = torch.zeros(shape, device=device)
         self.count = torch.zeros((*param_shape, n, n), device=device)
+        self.action_count = torch.zeros(shape, device=device)
 
     def update(self, batch: TensorDictBase) -> None:
         inc = batch.get(self.in_keys[0]).detach()  # [*P, *E, T, N, N]
@@ -219,10 +226,13 @@ class ActionContrastTrust(AgentTransform):
         n_ja = w.sum(red)  # [*P, N(j), A]
         s1 = torch.einsum("...ij,...ja->...ija", inc, w).sum(red)  # [*P, N(i), N(j), A]
         s2 = torch.einsum("...ij,...ja->...ija", inc * inc, w).sum(red)
-        seen = n_ja.unsqueeze(-3).expand_as(s1) > 0
+        n_ija = n_ja.unsqueeze(-3).expand_as(s1)
+        seen = n_ija > 0
         batch_mean = s1 / n_ja.unsqueeze(-3).clamp(min=1)
         batch_var = (s2 / n_ja.unsqueeze(-3).clamp(min=1) - batch_mean**2).clamp(min=0)
-        first = (self.count == 0).unsqueeze(-1) & seen
+        # the first batch in which an action is seen sets its statistics (an EMA started from
+        # the zeros of a never-seen action would fake a contrast between actions)
+        first = (self.action_count == 0) & seen
         rate = torch.where(first, torch.ones_like(batch_mean), torch.full_like(batch_mean, self.rate))
         upd = seen.to(inc.dtype) * rate
         self.mean = self.mean + upd * (batch_mean - self.mean)
@@ -230,18 +240,27 @@ class ActionContrastTrust(AgentTransform):
         self.count = self.count + valid.sum(red).unsqueeze(-1).unsqueeze(-1).expand_as(self.count).to(
             inc.dtype
         )
+        self.action_count = self.action_count + n_ija
+
+    def _action_moments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Mean and variance over the *seen* actions of ``m``, and the mean of ``v``, ``[*P, N, N]``."""
+        seen = (self.action_count > 0).to(self.mean.dtype)
+        n_seen = seen.sum(-1).clamp(min=1)
+        m_bar = (self.mean * seen).sum(-1) / n_seen
+        between = ((self.mean - m_bar.unsqueeze(-1)) ** 2 * seen).sum(-1) / n_seen
+        within = (self.var * seen).sum(-1) / n_seen
+        return m_bar, between, within
 
     def trust(self) -> torch.Tensor:
         """``[*P, N, N]`` trust gate ``w`` of every (sender, receiver) pair (1 before warm-up)."""
-        between = self.mean.var(-1, unbiased=False)
-        within = self.var.mean(-1)
+        _, between, within = self._action_moments()
         r2 = between / (between + within + 1e-8)
         w = ((r2 - self.r_low) / (self.r_high - self.r_low)).clamp(0.0, 1.0)
         return torch.where(self.count >= self.warmup, w, torch.ones_like(w))
 
     def offset(self) -> torch.Tensor:
         """``[*P, N, N]`` action-independent part ``b`` (0 before warm-up)."""
-        b = self.mean.mean(-1)
+        b = self._action_moments()[0]
         return torch.where(self.count >= self.warmup, b, torch.zeros_like(b))
 
     def transform_tensor(self, key, value, data):
@@ -256,11 +275,24 @@ class ActionContrastTrust(AgentTransform):
         protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
         return torch.where(protect, w.reshape(shape) * (value - b.reshape(shape)), value)
 
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        for name in ("mean", "var", "count"):
-            if name in state_dict:
-                setattr(self, name, torch.zeros_like(state_dict[name]))
-        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+    # Resizing the statistics happens in the per-module hook (not a ``load_state_dict``
+    # override) so that loading also works when the defence sits inside a parent module.
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
+        state_dict = dict(state_dict)
+        count, mean = state_dict.get(prefix + "count"), state_dict.get(prefix + "mean")
+        if prefix + "action_count" not in state_dict and count is not None and mean is not None:
+            # a state saved before per-action counts existed: every action counts as seen
+            state_dict[prefix + "action_count"] = (
+                count.unsqueeze(-1).expand(mean.shape).clone() if mean.numel() else torch.zeros(0)
+            )
+        for name in _STATS:
+            if prefix + name in state_dict:
+                setattr(self, name, torch.zeros_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def _repr_params(self):
         return {

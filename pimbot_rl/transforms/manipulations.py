@@ -335,17 +335,23 @@ class RandomIncentive(AgentTransform):
                 out[key_out] = torch.where(agent_row(inc, self.agent), recorded.to(inc.dtype), inc)
         return out
 
-    def state_dict(self, *args, **kwargs):
-        state = super().state_dict(*args, **kwargs)
-        state["generator_state"] = self.generator.get_state()
-        return state
+    # The generator state travels as ``<prefix>generator_state`` through the per-module hooks
+    # (not a ``state_dict`` override), so that it is prefixed and restored also when the
+    # transform sits inside a Compose, a TransformedEnv or any other parent module.
+    def _save_to_state_dict(self, destination, prefix, keep_vars):
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        destination[prefix + "generator_state"] = self.generator.get_state()
 
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        state_dict = dict(state_dict)
-        gen = state_dict.pop("generator_state", None)
-        if gen is not None:
-            self.generator.set_state(gen)
-        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
+        key = prefix + "generator_state"
+        if key in state_dict:
+            self.generator.set_state(state_dict[key])
+            state_dict = {k: v for k, v in state_dict.items() if k != key}
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def _repr_params(self):
         return {"agent": self.agent, "low": self.low, "high": self.high, "seed": self.seed}

@@ -96,5 +96,10 @@ def build_transforms(
                 raise ValueError(f"{kind}={name} takes no arguments, got {', '.join(sorted(cfg))}")
             continue
         t = _instantiate(kind, name, cls, cfg, context)
+        # an index given explicitly in the config must fit the game as well as `adversary`
+        if t.agent is not None:
+            check_agent(t.agent, n_agents, f"{kind}.agent")
+        for r in getattr(t, "receivers", None) or ():
+            check_agent(r, n_agents, f"{kind}.receivers")
         (act if t.stage == "act" else learn).append(t)
     return act, learn
