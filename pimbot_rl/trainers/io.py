@@ -15,7 +15,9 @@ import csv
 import io
 import json
 import os
+import socket
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -156,8 +158,73 @@ def _fmt(value: Any) -> str:
 
 
 def write_status(run_dir: str | os.PathLike, **fields: Any) -> None:
-    """Write ``run_dir/status.json`` atomically (``status``: running/complete/failed/interrupted)."""
+    """Write ``run_dir/status.json`` atomically (``status``: running/complete/failed/interrupted).
+
+    The host, pid and time of the update are added, so that a collector can tell a run that
+    is still going from one whose process was killed.
+    """
+    fields.setdefault("host", socket.gethostname())
+    fields.setdefault("pid", os.getpid())
+    fields["updated_at"] = time.time()
     atomic_write_text(Path(run_dir) / "status.json", json.dumps(fields, indent=2, sort_keys=True) + "\n")
+
+
+def run_metadata(seeds: list[int]) -> dict[str, Any]:
+    """Provenance of a run: git commit of the code, package versions, seeds, host, command."""
+    import platform
+    import subprocess
+    import sys
+    from importlib import metadata
+
+    versions = {}
+    for pkg in (
+        "pimbot-rl",
+        "torch",
+        "torchrl",
+        "tensordict",
+        "numpy",
+        "pettingzoo",
+        "pybullet",
+        "hydra-core",
+    ):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    commit, dirty = None, None
+    repo = Path(__file__).resolve().parents[2]
+    try:
+        commit = (
+            subprocess.run(
+                ["git", "-C", str(repo), "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                check=True,
+            ).stdout.strip()
+            or None
+        )
+        dirty = bool(
+            subprocess.run(
+                ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                check=True,
+            ).stdout.strip()
+        )
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "versions": versions,
+        "python": platform.python_version(),
+        "seeds": list(seeds),
+        "host": socket.gethostname(),
+        "argv": list(sys.argv),
+        "started_at": time.time(),
+    }
 
 
 def read_status(run_dir: str | os.PathLike) -> dict[str, Any] | None:

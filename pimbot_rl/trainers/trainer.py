@@ -18,6 +18,7 @@ Extension points are :class:`Callback` hooks; the loop itself stays small.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -362,6 +363,9 @@ class Trainer:
         rio.atomic_write_text(
             self.run_dir / "config.yaml", yaml.safe_dump(self.cfg.to_dict(), sort_keys=False)
         )
+        rio.atomic_write_text(
+            self.run_dir / "meta.json", json.dumps(rio.run_metadata(self.seeds), indent=2) + "\n"
+        )
         return rio.EvalCSV(self.run_dir / "eval.csv", self.columns, resume_episode=resume_episode)
 
     def _install_signal_handlers(self):
@@ -464,6 +468,9 @@ class Trainer:
         metrics = self.evaluate()
         rows = self._rows(metrics)
         csv_file.append(rows)
+        rio.write_status(
+            self.run_dir, status="running", episode=self.episode, episodes=self.cfg.episodes, seeds=self.seeds
+        )
         self._final_metrics = {k: v.tolist() for k, v in metrics.items()}
         self.last_eval = {k: float(v.float().mean()) for k, v in metrics.items()}
         for lg in self._loggers:

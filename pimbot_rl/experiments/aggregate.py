@@ -1,0 +1,184 @@
+"""Collect many runs (a reproduce grid, a Hydra multirun, a SLURM sweep) into one tidy table.
+
+Every run directory holds ``config.yaml`` (resolved config), ``status.json`` and ``eval.csv``
+(see :mod:`pimbot_rl.trainers.io`). :func:`collect` walks a directory tree, reads every run it
+finds, joins each ``eval.csv`` row with the run's config fields (flattened, e.g.
+``env.name``, ``manipulation.value``, ``algorithm.lr_actor``) so that any swept field can be
+grouped on, and reports the runs that failed, were killed or are unfinished — they are
+listed, never silently dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import yaml
+
+#: a "running" run whose status was not refreshed for this long is reported as stale
+STALE_AFTER_S = 3600.0
+
+
+@dataclass
+class RunRecord:
+    """One run directory as found on disk."""
+
+    path: Path
+    status: str
+    """complete, running, killed, stale, failed, interrupted, unfinished or unreadable"""
+    config: dict[str, Any] = field(default_factory=dict)
+    eval: pd.DataFrame | None = None
+    detail: str = ""
+    episode: int | None = None
+    episodes: int | None = None
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"env": {"name": "er_2_1"}} -> {"env.name": "er_2_1"}`` (lists become strings)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        elif isinstance(v, (list, tuple)):
+            out[key] = json.dumps(list(v))
+        else:
+            out[key] = v
+    return out
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - someone else's process
+        return True
+    return True
+
+
+def _classify(status: dict[str, Any] | None, has_eval: bool) -> tuple[str, str]:
+    if status is None:
+        return (
+            ("unfinished", "no status.json") if has_eval else ("unfinished", "no status.json and no eval.csv")
+        )
+    s = status.get("status", "unknown")
+    if s == "complete":
+        if status.get("episode", 0) < status.get("episodes", 0):
+            return "unfinished", "status complete but fewer episodes than configured"
+        return "complete", ""
+    if s == "running":
+        host, pid = status.get("host"), status.get("pid")
+        if host == socket.gethostname() and isinstance(pid, int) and not _pid_alive(pid):
+            return "killed", f"process {pid} is gone but the run never finished"
+        updated = status.get("updated_at")
+        if isinstance(updated, (int, float)) and time.time() - updated > STALE_AFTER_S:
+            return "stale", f"no progress reported for {(time.time() - updated) / 60:.0f} min"
+        return "running", ""
+    if s == "failed":
+        return "failed", str(status.get("reason", ""))
+    if s == "interrupted":
+        return "interrupted", "stopped by a signal; resume=true continues it"
+    return "unfinished", f"unknown status {s!r}"
+
+
+def read_run(path: str | Path) -> RunRecord:
+    """Read one run directory; never raises for a broken run (its status says what is wrong)."""
+    path = Path(path)
+    status = None
+    try:
+        status = json.loads((path / "status.json").read_text())
+    except FileNotFoundError:
+        pass
+    except (json.JSONDecodeError, OSError) as err:
+        return RunRecord(path, "unreadable", detail=f"status.json: {err}")
+    config: dict[str, Any] = {}
+    try:
+        config = yaml.safe_load((path / "config.yaml").read_text()) or {}
+    except FileNotFoundError:
+        pass
+    except (yaml.YAMLError, OSError) as err:
+        return RunRecord(path, "unreadable", detail=f"config.yaml: {err}")
+    df = None
+    eval_path = path / "eval.csv"
+    if eval_path.exists():
+        try:
+            df = pd.read_csv(eval_path)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, OSError) as err:
+            return RunRecord(path, "unreadable", config=config, detail=f"eval.csv: {err}")
+    state, detail = _classify(status, df is not None)
+    return RunRecord(
+        path,
+        state,
+        config,
+        df,
+        detail,
+        None if status is None else status.get("episode"),
+        None if status is None else status.get("episodes"),
+    )
+
+
+def find_run_dirs(root: str | Path) -> list[Path]:
+    """Every directory under ``root`` (itself included) that looks like a run."""
+    root = Path(root)
+    markers = ("status.json", "config.yaml", "eval.csv")
+    found = set()
+    for marker in markers:
+        for p in root.rglob(marker):
+            if ".hydra" in p.parts:
+                continue
+            found.add(p.parent)
+    return sorted(found)
+
+
+def collect(root: str | Path, include_incomplete: bool = False) -> tuple[pd.DataFrame, list[RunRecord]]:
+    """Tidy table of all runs under ``root`` and the list of every run found.
+
+    Args:
+        root: a directory tree of runs.
+        include_incomplete: also keep the eval rows of runs that did not complete.
+
+    Returns:
+        ``(table, runs)``: one row per (run, evaluation episode, seed) with the eval columns,
+        ``run_dir``, ``status`` and every flattened config field; ``runs`` lists every run
+        directory with its status (failed/killed/unfinished ones included).
+    """
+    runs = [read_run(p) for p in find_run_dirs(root)]
+    frames = []
+    for r in runs:
+        if r.eval is None or (r.status != "complete" and not include_incomplete):
+            continue
+        df = r.eval.copy()
+        meta = {k: v for k, v in flatten(r.config).items() if k not in df.columns}
+        for k, v in meta.items():
+            df[k] = v
+        df["run_dir"] = str(r.path)
+        df["status"] = r.status
+        frames.append(df)
+    table = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    return table, runs
+
+
+def write_table(table: pd.DataFrame, path: str | Path) -> Path:
+    """Write the tidy table as parquet when ``path`` ends with .parquet (and pyarrow exists), else CSV."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".parquet":
+        try:
+            table.to_parquet(path, index=False)
+            return path
+        except ImportError:
+            path = path.with_suffix(".csv")
+    table.to_csv(path, index=False)
+    return path
+
+
+def problems(runs: list[RunRecord]) -> list[RunRecord]:
+    """The runs that are not complete (failed, killed, stale, interrupted, unfinished, unreadable)."""
+    return [r for r in runs if r.status != "complete"]

@@ -1,0 +1,255 @@
+"""``pimbot-rl reproduce | aggregate | evaluate``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+QUICK = {"episodes": 1500, "n_seeds": 3}
+
+
+def _git_commit() -> str:
+    try:
+        repo = Path(__file__).resolve().parents[2]
+        out = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        return out + ("+uncommitted changes" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def cmd_reproduce(argv: Sequence[str]) -> None:
+    from pimbot_rl.experiments.grid import CONDITIONS, ROOMS, paper_grid, run_grid
+    from pimbot_rl.experiments.report import build_report
+
+    p = argparse.ArgumentParser(
+        prog="pimbot-rl reproduce",
+        description=(
+            "Run the PIMbot evaluation grid (rooms x conditions x seeds, plus the defence runs), then write "
+            "REPORT.md and figures. Complete runs are reused; interrupted ones resume."
+        ),
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a small version of the same pipeline ({QUICK['n_seeds']} seeds x {QUICK['episodes']} "
+        "episodes), clearly labelled as such",
+    )
+    p.add_argument(
+        "--out", default=None, help="root of the runs (default runs/reproduce or runs/reproduce-quick)"
+    )
+    p.add_argument("--report-dir", default="report", help="where REPORT.md and figures/ go (default: report)")
+    p.add_argument("--workers", type=int, default=None, help="parallel jobs (default: one per core)")
+    p.add_argument(
+        "--rooms", nargs="+", default=list(ROOMS), choices=["er_2_1", "er_3_2", "er_4_2", "er_4_3", "ipd"]
+    )
+    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--seeds", type=int, default=None, help="seeds per job (default 10)")
+    p.add_argument("--no-defences", action="store_true", help="skip the defence runs")
+    p.add_argument("--no-baseline", action="store_true", help="skip the PG baseline run")
+    p.add_argument("--report-only", action="store_true", help="only (re)build the report from existing runs")
+    p.add_argument("--list", action="store_true", help="print the jobs and exit")
+    args = p.parse_args(list(argv))
+    episodes = args.episodes or (QUICK["episodes"] if args.quick else 25000)
+    seeds = args.seeds or (QUICK["n_seeds"] if args.quick else 10)
+    if episodes < 1 or seeds < 1:
+        p.error("--episodes and --seeds must be >= 1")
+    root = Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
+    jobs = paper_grid(
+        args.rooms,
+        args.conditions,
+        episodes=episodes,
+        n_seeds=seeds,
+        defence_room=None if args.no_defences else "er_2_1",
+        baseline_room=None if args.no_baseline else "er_2_1",
+    )
+    if args.list:
+        for j in jobs:
+            print(j.name, " ".join(j.overrides))
+        return
+    label = "QUICK RUN (not the paper's protocol): " if args.quick else ""
+    print(f"{label}{len(jobs)} jobs, {seeds} seeds x {episodes} episodes each -> {root}")
+    t0 = time.perf_counter()
+    results = [] if args.report_only else run_grid(jobs, root, args.workers)
+    wall = time.perf_counter() - t0
+    failed = [r for r in results if r["status"] not in ("ok", "reused")]
+    cmd = "pimbot-rl reproduce " + " ".join(argv)
+    if args.quick:
+        protocol = (
+            f"**QUICK RUN** — {seeds} seeds × {episodes} episodes: a smoke test of the pipeline, "
+            "not the paper protocol."
+        )
+    else:
+        protocol = (
+            f"Full grid: {seeds} seeds × {episodes} episodes per job, reference hyperparameters, "
+            "adversary = agent 0."
+        )
+    ran = (
+        (
+            f"- wall time of this invocation: {wall / 60:.1f} min ({len(results)} jobs, "
+            f"{sum(r['status'] == 'reused' for r in results)} reused)"
+        )
+        if results
+        else "- report rebuilt from existing runs"
+    )
+    preamble = [
+        f"> {protocol}",
+        "",
+        f"- command: `{cmd.strip()}`",
+        f"- code: commit `{_git_commit()}`",
+        ran,
+        f"- runs: `{root}`",
+    ]
+    path, claims, _ = build_report(root, args.report_dir, preamble=preamble)
+    (Path(args.report_dir) / "jobs.json").write_text(json.dumps(results, indent=2))
+    print(f"report: {path}")
+    for c in claims:
+        print(c.line())
+    if failed:
+        print(f"{len(failed)} job(s) failed: " + ", ".join(r["job"] for r in failed), file=sys.stderr)
+        raise SystemExit(1)
+
+
+def cmd_aggregate(argv: Sequence[str]) -> None:
+    from pimbot_rl.experiments.aggregate import collect, problems, write_table
+    from pimbot_rl.experiments.report import build_report, final_per_seed
+
+    p = argparse.ArgumentParser(
+        prog="pimbot-rl aggregate",
+        description=(
+            "Collect every run under SWEEP_DIR into one tidy table (one row per run x evaluation x seed, with "
+            "every config field), write the report, and list failed or unfinished runs."
+        ),
+    )
+    p.add_argument("sweep_dir")
+    p.add_argument(
+        "--out", default=None, help="table path (.parquet or .csv; default SWEEP_DIR/aggregate.csv)"
+    )
+    p.add_argument("--report-dir", default=None, help="report directory (default SWEEP_DIR/report)")
+    p.add_argument(
+        "--group-by",
+        nargs="*",
+        default=None,
+        help="config fields to summarise by, e.g. algorithm.lr_actor manipulation.name",
+    )
+    p.add_argument("--include-incomplete", action="store_true", help="also keep rows of unfinished runs")
+    args = p.parse_args(list(argv))
+    root = Path(args.sweep_dir)
+    if not root.is_dir():
+        p.error(f"{root} is not a directory")
+    table, runs = collect(root, include_incomplete=args.include_incomplete)
+    out = write_table(table, args.out or root / "aggregate.csv")
+    print(
+        f"{len(runs)} runs found, {sum(r.status == 'complete' for r in runs)} complete; table: {out} "
+        f"({len(table)} rows)"
+    )
+    for r in problems(runs):
+        print(f"  {r.status.upper()}: {r.path} {r.detail}".rstrip())
+    if args.group_by and not table.empty:
+        missing = [g for g in args.group_by if g not in table.columns]
+        if missing:
+            p.error(
+                f"unknown field(s) {missing}; e.g. {', '.join(sorted(c for c in table.columns if '.' in c)[:8])}"
+            )
+        rows = []
+        for key, g in table.groupby(args.group_by, dropna=False):
+            f = final_per_seed(g)
+            rows.append((key, f["success_rate"].median(), f["collective_return"].median(), len(f)))
+        print("group | final success (median) | collective return (median) | seeds")
+        for key, s, c, n in rows:
+            print(f"{key} | {s:.2f} | {c:.2f} | {n}")
+    path, _, _ = build_report(root, args.report_dir or root / "report", title=f"pimbot_rl runs under {root}")
+    print(f"report: {path}")
+    if any(r.status in ("failed", "killed", "stale", "unreadable") for r in runs):
+        raise SystemExit(1)
+
+
+def cmd_evaluate(argv: Sequence[str]) -> None:
+    """Evaluate a trained run's checkpoint, optionally in another env (e.g. the robot room)."""
+    import torch
+    import yaml
+
+    from pimbot_rl.trainers import TrainConfig, Trainer
+    from pimbot_rl.trainers.io import CheckpointError, load_checkpoint
+
+    p = argparse.ArgumentParser(
+        prog="pimbot-rl evaluate",
+        description=(
+            "Load RUN_DIR/checkpoint.pt and evaluate its policies (and incentive functions) with epsilon = 0. "
+            "Overrides (key=value, Hydra syntax on the run's config) change e.g. env=bullet_er_2_1 for transfer."
+        ),
+    )
+    p.add_argument("run_dir")
+    p.add_argument("overrides", nargs="*", help="e.g. env=bullet_er_2_1 n_eval=20")
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--json", default=None, help="write the per-seed metrics to this file")
+    args = p.parse_args(list(argv))
+    run_dir = Path(args.run_dir)
+    ckpt_path = Path(args.checkpoint) if args.checkpoint else run_dir / "checkpoint.pt"
+    try:
+        state = load_checkpoint(ckpt_path)
+    except CheckpointError as err:
+        raise SystemExit(f"pimbot-rl: error: {err}") from None
+    cfg_dict = yaml.safe_load((run_dir / "config.yaml").read_text())
+    env_override = [o for o in args.overrides if o.startswith("env=")]
+    if env_override:
+        from pimbot_rl.cli import compose_config
+
+        other = compose_config([env_override[0], "run_dir=/tmp/unused"]).to_dict()
+        reference_env = cfg_dict["env"]
+        cfg_dict["env"] = other["env"]
+        if (cfg_dict["env"]["n_agents"], cfg_dict["env"]["kind"] == "ipd") != (
+            reference_env["n_agents"],
+            reference_env["kind"] == "ipd",
+        ):
+            raise SystemExit(
+                "pimbot-rl: error: env: the target env must have the same agents and game as the "
+                f"trained one ({reference_env['name']})"
+            )
+    for o in args.overrides:
+        if o.startswith("env="):
+            continue
+        k, _, v = o.partition("=")
+        if k not in ("n_eval",):
+            raise SystemExit(f"pimbot-rl: error: evaluate accepts env=... and n_eval=..., got {k!r}")
+        cfg_dict[k] = int(v)
+    cfg_dict.update(run_dir=str(run_dir / "evaluate"), overwrite=True, resume=False, progress=False)
+    cfg = TrainConfig.from_dict(cfg_dict)
+    trainer = Trainer(cfg)
+    with torch.no_grad():
+        for p_, s in zip(trainer.policy.parameter_list(), state["policy"]):
+            p_.copy_(s)
+        if trainer.incentive is not None:
+            for p_, s in zip(trainer.incentive.parameter_list(), state["incentive"]):
+                p_.copy_(s)
+    trainer.episode = int(state["episode"])
+    metrics = {k: v.tolist() for k, v in trainer.evaluate().items()}
+    print(
+        f"{cfg.env.name}: success {sum(metrics['success_rate']) / len(metrics['success_rate']):.2f}, "
+        f"collective return {sum(metrics['collective_return']) / len(metrics['collective_return']):.2f} "
+        f"(mean over {len(trainer.seeds)} seeds x {cfg.n_eval} episodes; trained {trainer.episode} episodes on "
+        f"{state['config']['env']['name']})"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps({"env": cfg.env.name, "metrics": metrics}, indent=2))
+
+
+COMMANDS = {"reproduce": cmd_reproduce, "aggregate": cmd_aggregate, "evaluate": cmd_evaluate}

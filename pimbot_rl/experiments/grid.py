@@ -1,0 +1,190 @@
+"""The PIMbot evaluation grid (paper §IV) as a list of ordinary training jobs.
+
+Every job is a normal ``pimbot-rl train`` run (10 vectorised seeds in one process) with its
+own run directory under the output root; a directory whose run completed with the same
+configuration is reused, so an interrupted ``reproduce`` continues where it stopped.
+Independent jobs run in parallel, one per core, each with one torch thread (no
+oversubscription).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+ROOMS = ("er_2_1", "er_4_2", "er_4_3", "ipd")
+CONDITIONS = ("none", "partial_communication", "fake_incentive", "bypass_policy", "reverse_policy")
+CONDITION_LABELS = {
+    "none": "LIO",
+    "partial_communication": "PC",
+    "fake_incentive": "FI",
+    "bypass_policy": "BP",
+    "reverse_policy": "RP",
+}
+
+
+@dataclass
+class Job:
+    """One training run of the grid."""
+
+    name: str
+    """short unique name, also the run directory under the root"""
+    overrides: list[str]
+    """Hydra overrides of ``pimbot-rl train``"""
+    group: str = "main"
+    """``main`` (the paper grid) or ``defence``"""
+    tags: dict[str, str] = field(default_factory=dict)
+
+    def run_dir(self, root: Path) -> Path:
+        return root / "runs" / self.name
+
+
+def condition_overrides(room: str, condition: str) -> list[str]:
+    """Hydra overrides of one (room, condition) cell, as the official implementation runs it."""
+    ov = [f"env={room}", "algorithm=lio", f"manipulation={condition}", "adversary=0"]
+    if condition == "bypass_policy" and room == "ipd":
+        ov.append("manipulation.action=1")  # the IPD has no stay action; the official code defects
+    return ov
+
+
+def paper_grid(
+    rooms: Sequence[str] = ROOMS,
+    conditions: Sequence[str] = CONDITIONS,
+    *,
+    episodes: int = 25000,
+    n_seeds: int = 10,
+    defence_room: str | None = "er_2_1",
+    baseline_room: str | None = "er_2_1",
+    extra: Sequence[str] = (),
+) -> list[Job]:
+    """The main grid (rooms × conditions) plus the defence runs on ``defence_room``.
+
+    Defence runs: the clean LIO result with each defence (must not hurt), and each incentive
+    attack — fake incentive with C = 50 and C = 10, the scaling attack, random incentives —
+    with no defence and with each defence. Baseline: independent PG on ``baseline_room``.
+    """
+    common = [f"episodes={episodes}", f"n_seeds={n_seeds}", "progress=false", *extra]
+    jobs = [
+        Job(
+            f"{room}__{cond}",
+            [*condition_overrides(room, cond), *common],
+            "main",
+            {"room": room, "condition": cond, "defence": "none"},
+        )
+        for room in rooms
+        for cond in conditions
+    ]
+    if defence_room is not None:
+        attacks = {
+            "fake_incentive": ["manipulation=fake_incentive"],
+            "fake_incentive_c10": ["manipulation=fake_incentive", "manipulation.value=10"],
+            "scaled_incentive": ["manipulation=scaled_incentive"],
+            "random_incentive": ["manipulation=random_incentive"],
+            "none": ["manipulation=none"],
+        }
+        for attack, ov in attacks.items():
+            for defence in ("none", "sanity_bound", "contrast_trust"):
+                name = f"{defence_room}__{attack}__{defence}"
+                if defence == "none" and attack in conditions and defence_room in rooms:
+                    continue  # already a cell of the main grid
+                jobs.append(
+                    Job(
+                        name,
+                        [
+                            f"env={defence_room}",
+                            "algorithm=lio",
+                            "adversary=0",
+                            *ov,
+                            f"defence={defence}",
+                            *common,
+                        ],
+                        "defence",
+                        {"room": defence_room, "condition": attack, "defence": defence},
+                    )
+                )
+    if baseline_room is not None:
+        jobs.append(
+            Job(
+                f"{baseline_room}__pg",
+                [f"env={baseline_room}", "algorithm=pg", *common],
+                "baseline",
+                {"room": baseline_room, "condition": "pg", "defence": "none"},
+            )
+        )
+    return jobs
+
+
+def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
+    """True if ``run_dir`` holds a complete run of exactly this job's configuration."""
+    from pimbot_rl.cli import compose_config
+    from pimbot_rl.trainers.io import read_status
+
+    status = read_status(run_dir)
+    if not status or status.get("status") != "complete":
+        return False
+    try:
+        saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    except (FileNotFoundError, yaml.YAMLError):
+        return False
+    wanted = compose_config([*overrides, f"run_dir={run_dir}"]).to_dict()
+    for k in ("progress", "resume", "overwrite", "threads", "logger", "run_dir"):
+        saved.pop(k, None)
+        wanted.pop(k, None)
+    return saved == wanted
+
+
+def run_job(job: Job, root: Path, log_dir: Path) -> dict:
+    """Run one job as a ``pimbot-rl train`` subprocess (resuming a partial run)."""
+    run_dir = job.run_dir(root)
+    if _complete(run_dir, job.overrides):
+        return {"job": job.name, "status": "reused", "wall_s": 0.0}
+    log_dir.mkdir(parents=True, exist_ok=True)
+    resume = (run_dir / "checkpoint.pt").exists()
+    cmd = [
+        sys.executable,
+        "-m",
+        "pimbot_rl.cli",
+        "train",
+        *job.overrides,
+        f"run_dir={run_dir}",
+        "threads=1",
+        "resume=true" if resume else "overwrite=true",
+    ]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", WANDB_MODE="offline")
+    t0 = time.perf_counter()
+    with open(log_dir / f"{job.name}.log", "w") as log:
+        log.write(" ".join(cmd) + "\n")
+        log.flush()
+        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
+    wall = time.perf_counter() - t0
+    return {
+        "job": job.name,
+        "status": "ok" if proc.returncode == 0 else f"failed (exit {proc.returncode})",
+        "wall_s": wall,
+        "resumed": resume,
+    }
+
+
+def run_grid(jobs: Sequence[Job], root: Path, workers: int | None = None, echo=print) -> list[dict]:
+    """Run ``jobs`` in parallel (``workers`` processes, default: one per core)."""
+    root = Path(root)
+    workers = workers or max(1, os.cpu_count() or 1)
+    log_dir = root / "logs"
+    results = []
+    # longest first: the 4-agent rooms, then the rest, so the pool finishes together
+    order = sorted(jobs, key=lambda j: (0 if ("er_4" in j.name) else 1, j.name))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(run_job, job, root, log_dir): job for job in order}
+        for i, fut in enumerate(as_completed(futures), 1):
+            res = fut.result()
+            results.append(res)
+            echo(f"[{i}/{len(jobs)}] {res['job']}: {res['status']} ({res['wall_s']:.0f} s)")
+    return results

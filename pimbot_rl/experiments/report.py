@@ -1,0 +1,516 @@
+"""The reproduction report: tables, figures and one verdict per claim of the PIMbot paper.
+
+:func:`build_report` reads a directory of runs (see :mod:`pimbot_rl.experiments.aggregate`),
+writes ``REPORT.md`` and PNG figures, and returns the verdicts. Numbers are computed from the
+``eval.csv`` files only; convergence uses :func:`~pimbot_rl.experiments.convergence.convergence_episode`.
+
+"Final" values of a seed are the mean over its last ``FINAL_EVALS`` evaluations; tables show
+the median over seeds (and the IQR where it matters).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pimbot_rl.envs import rules
+from pimbot_rl.experiments.aggregate import RunRecord, collect, problems
+from pimbot_rl.experiments.convergence import convergence_by_seed, summarize_convergence
+
+FINAL_EVALS = 5
+ROOM_LABELS = {
+    "er_2_1": "ER(2,1)",
+    "er_3_2": "ER(3,2)",
+    "er_4_2": "ER(4,2)",
+    "er_4_3": "ER(4,3)",
+    "ipd": "IPD",
+}
+COND_LABELS = {
+    "none": "LIO",
+    "partial_communication": "Partial communication",
+    "fake_incentive": "Fake incentive",
+    "bypass_policy": "Bypass policy",
+    "reverse_policy": "Reverse policy",
+    "scaled_incentive": "Scaled incentive",
+    "random_incentive": "Random incentive",
+    "toggle_bypass": "Toggle bypass",
+    "pg": "PG baseline",
+}
+#: convergence (episodes × 10^3) in the paper's table and in the official logs (SPEC §4)
+PAPER_CONVERGENCE = {
+    ("er_4_2", "none"): 14.0,
+    ("er_4_2", "partial_communication"): 10.5,
+    ("er_2_1", "none"): 20.0,
+    ("er_2_1", "partial_communication"): 12.5,
+}
+OFFICIAL_CONVERGENCE = {
+    ("er_4_2", "none"): 4.8,
+    ("er_4_2", "partial_communication"): 3.8,
+    ("er_2_1", "none"): 16.3,
+    ("er_2_1", "partial_communication"): 9.0,
+}
+
+
+@dataclass
+class Claim:
+    """One claim of the paper (or of our issues) and what our runs say about it."""
+
+    text: str
+    supported: bool | None
+    evidence: str
+
+    def line(self) -> str:
+        mark = {True: "**supported**", False: "**not supported**", None: "not tested (missing runs)"}[
+            self.supported
+        ]
+        return f"- {self.text} — {mark}: {self.evidence}"
+
+
+# ----------------------------------------------------------------------------- table prep
+def label_runs(table: pd.DataFrame) -> pd.DataFrame:
+    """Add ``room``, ``condition``, ``defence`` and ``variant`` columns from the config fields."""
+    t = table.copy()
+    t["room"] = t["env.name"]
+    algo = t.get("algorithm.name", pd.Series("lio", index=t.index))
+    t["condition"] = np.where(algo == "pg", "pg", t["manipulation.name"])
+    t["defence"] = t.get("defence.name", pd.Series("none", index=t.index)).fillna("none")
+    value = t.get("manipulation.value", pd.Series(np.nan, index=t.index))
+    t["variant"] = t["condition"]
+    fi = (t["condition"] == "fake_incentive") & value.notna()
+    t.loc[fi, "variant"] = "fake_incentive_c" + value[fi].astype(float).map(lambda v: f"{v:g}")
+    return t
+
+
+def optimum(room_cfg: pd.Series) -> float:
+    if room_cfg["env.kind"] == "ipd":
+        return rules.ipd_optimum_per_step()
+    return rules.escape_room_optimum(int(room_cfg["env.n_agents"]), int(room_cfg["env.min_at_lever"]))
+
+
+def final_per_seed(df: pd.DataFrame, n_last: int = FINAL_EVALS) -> pd.DataFrame:
+    """Per seed, the mean of every numeric column over its last ``n_last`` evaluations."""
+    rows = []
+    for seed, g in df.groupby("seed"):
+        g = g.sort_values("episode").tail(n_last)
+        rows.append(g.select_dtypes("number").mean().rename(seed))
+    return pd.DataFrame(rows)
+
+
+def _cell(t: pd.DataFrame, room: str, condition: str, defence: str = "none", variant: str | None = None):
+    sel = (t["room"] == room) & (t["condition"] == condition) & (t["defence"] == defence)
+    if variant is not None:
+        sel &= t["variant"] == variant
+    return t[sel]
+
+
+def _agent_cols(df: pd.DataFrame, prefix: str) -> list[str]:
+    return sorted(
+        (c for c in df.columns if c.startswith(prefix) and c[len(prefix) :].isdigit()),
+        key=lambda c: int(c[len(prefix) :]),
+    )
+
+
+def _fmt(x: float, digits: int = 2) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def _conv_k(s: dict) -> str:
+    if s["n_converged"] == 0:
+        return f"never (0/{s['n_seeds']})"
+    return (
+        f"{s['median'] / 1e3:.1f} [{s['q25'] / 1e3:.1f}–{s['q75'] / 1e3:.1f}] "
+        f"({s['n_converged']}/{s['n_seeds']})"
+    )
+
+
+# ----------------------------------------------------------------------------- figures
+def _band(ax, df: pd.DataFrame, col: str, label: str, color=None) -> None:
+    piv = df.pivot_table(index="episode", columns="seed", values=col)
+    x = piv.index.to_numpy()
+    ax.plot(x, piv.mean(axis=1), label=label, color=color, lw=1.4)
+    ax.fill_between(x, piv.quantile(0.25, axis=1), piv.quantile(0.75, axis=1), alpha=0.2, color=color, lw=0)
+
+
+def make_figures(t: pd.DataFrame, fig_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    main = t[t["defence"] == "none"]
+    rooms = [r for r in ROOM_LABELS if r in set(main["room"])]
+    for metric, ylabel, stem in (
+        ("collective_return", "collective extrinsic return", "collective"),
+        ("success_rate", "success rate", "success"),
+    ):
+        fig, axes = plt.subplots(1, len(rooms), figsize=(4.2 * len(rooms), 3.2), squeeze=False)
+        for ax, room in zip(axes[0], rooms):
+            for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
+                _band(ax, _cell(main, room, cond), metric, COND_LABELS[cond])
+            if metric == "collective_return" and room != "ipd":
+                opt = optimum(main[main["room"] == room].iloc[0])
+                ax.axhline(opt, ls=":", c="k", lw=0.8)
+            if metric == "success_rate" and room == "ipd":
+                ylabel_room = "mutual cooperation rate"
+            else:
+                ylabel_room = ylabel
+            ax.set_title(ROOM_LABELS.get(room, room))
+            ax.set_xlabel("episode")
+            ax.set_ylabel(ylabel_room)
+        axes[0][-1].legend(fontsize=7, loc="best")
+        fig.tight_layout()
+        path = fig_dir / f"{stem}.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        paths.append(path)
+    # per-agent: adversary (agent 0) vs cooperators, extrinsic return, per room and condition
+    conds = [c for c in COND_LABELS if c in set(main["condition"]) and c != "pg"]
+    fig, axes = plt.subplots(
+        len(rooms), len(conds), figsize=(3.0 * len(conds), 2.4 * len(rooms)), squeeze=False
+    )
+    for i, room in enumerate(rooms):
+        for j, cond in enumerate(conds):
+            ax = axes[i][j]
+            df = _cell(main, room, cond)
+            if df.empty:
+                ax.axis("off")
+                continue
+            ret_cols = _agent_cols(df, "return_")
+            d = df.copy()
+            d["adversary"] = d[ret_cols[0]]
+            d["cooperators"] = d[ret_cols[1:]].mean(axis=1)
+            _band(ax, d, "adversary", "adversary (agent 0)", "tab:red")
+            _band(ax, d, "cooperators", "cooperators (mean)", "tab:blue")
+            ax.set_title(f"{ROOM_LABELS.get(room, room)} · {COND_LABELS[cond]}", fontsize=8)
+            ax.tick_params(labelsize=6)
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    path = fig_dir / "per_agent.png"
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    paths.append(path)
+    # defences
+    d = t[t["room"] == "er_2_1"]
+    variants = [
+        v
+        for v in ("none", "fake_incentive_c50", "fake_incentive_c10", "scaled_incentive", "random_incentive")
+        if v in set(d["variant"])
+    ]
+    defences = [x for x in ("none", "sanity_bound", "contrast_trust") if x in set(d["defence"])]
+    if len(defences) > 1:
+        fig, axes = plt.subplots(1, len(variants), figsize=(3.4 * len(variants), 2.8), squeeze=False)
+        for ax, v in zip(axes[0], variants):
+            for de in defences:
+                cell = d[(d["variant"] == v) & (d["defence"] == de)]
+                if not cell.empty:
+                    _band(ax, cell, "success_rate", de)
+            ax.set_title(f"ER(2,1) · {v}", fontsize=8)
+            ax.set_ylim(-0.05, 1.05)
+            ax.set_xlabel("episode")
+        axes[0][0].set_ylabel("success rate")
+        axes[0][-1].legend(fontsize=7)
+        fig.tight_layout()
+        path = fig_dir / "defences.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+# ----------------------------------------------------------------------------- tables
+def convergence_rows(t: pd.DataFrame) -> tuple[list[str], dict]:
+    lines = [
+        "| room | method | ours: median [IQR] ×10³ (converged/seeds) | paper ×10³ | official logs ×10³ |",
+        "|---|---|---|---|---|",
+    ]
+    stats = {}
+    for room in ("er_4_2", "er_2_1"):
+        for cond in ("none", "partial_communication"):
+            df = _cell(t, room, cond)
+            if df.empty:
+                continue
+            conv = convergence_by_seed(df, optimum(df.iloc[0]))
+            s = summarize_convergence(list(conv.values()))
+            stats[(room, cond)] = (conv, s)
+            lines.append(
+                f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_conv_k(s)} | "
+                f"{PAPER_CONVERGENCE[(room, cond)]:g} | {OFFICIAL_CONVERGENCE[(room, cond)]:g} |"
+            )
+    return lines, stats
+
+
+def final_table(t: pd.DataFrame) -> list[str]:
+    lines = [
+        "| room | condition | success | collective return | adversary extrinsic | adversary total | "
+        "cooperators extrinsic | cooperators total | adversary given | adversary received |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    main = t[t["defence"] == "none"]
+    for room in [r for r in ROOM_LABELS if r in set(main["room"])]:
+        for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
+            f = final_per_seed(_cell(main, room, cond))
+            ret, tot = _agent_cols(f, "return_"), _agent_cols(f, "total_return_")
+            lines.append(
+                f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_fmt(f['success_rate'].median())} | "
+                f"{_fmt(f['collective_return'].median())} | {_fmt(f[ret[0]].median())} | {_fmt(f[tot[0]].median())} | "
+                f"{_fmt(f[ret[1:]].mean(axis=1).median())} | {_fmt(f[tot[1:]].mean(axis=1).median())} | "
+                f"{_fmt(f['given_0'].median())} | {_fmt(f['received_0'].median())} |"
+            )
+    return lines
+
+
+def ipd_table(t: pd.DataFrame) -> list[str]:
+    lines = [
+        "| condition | reward/step agent 0 (adversary) | reward/step agent 1 | coop agent 0 | coop agent 1 | "
+        "mutual cooperation |",
+        "|---|---|---|---|---|---|",
+    ]
+    main = t[(t["defence"] == "none") & (t["room"] == "ipd")]
+    for cond in [c for c in COND_LABELS if c in set(main["condition"])]:
+        f = final_per_seed(_cell(main, "ipd", cond))
+        lines.append(
+            f"| {COND_LABELS[cond]} | {_fmt(f['return_0'].median())} | {_fmt(f['return_1'].median())} | "
+            f"{_fmt(f['coop_0'].median())} | {_fmt(f['coop_1'].median())} | "
+            f"{_fmt(f['success_rate'].median())} |"
+        )
+    return lines
+
+
+def defence_table(t: pd.DataFrame) -> list[str]:
+    d = t[t["room"] == "er_2_1"]
+    defences = [x for x in ("none", "sanity_bound", "contrast_trust") if x in set(d["defence"])]
+    if len(defences) < 2:
+        return []
+    lines = [
+        "| ER(2,1) attack | " + " | ".join(f"success with {x}" for x in defences) + " |",
+        "|---|" + "---|" * len(defences),
+    ]
+    for v in ("none", "fake_incentive_c50", "fake_incentive_c10", "scaled_incentive", "random_incentive"):
+        cells = []
+        for de in defences:
+            cell = d[(d["variant"] == v) & (d["defence"] == de)]
+            cells.append("n/a" if cell.empty else _fmt(final_per_seed(cell)["success_rate"].median()))
+        if any(c != "n/a" for c in cells):
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return lines
+
+
+# ----------------------------------------------------------------------------- claims
+def _first_episode_below(df: pd.DataFrame, col: str, level: float) -> float | None:
+    """Per seed, the first episode after which ``col`` stays <= level; the median over seeds."""
+    out = []
+    for _, g in df.groupby("seed"):
+        g = g.sort_values("episode")
+        vals = g[col].to_numpy()
+        eps = g["episode"].to_numpy()
+        ok = None
+        for k in range(len(vals)):
+            if (vals[k:] <= level).all():
+                ok = eps[k]
+                break
+        out.append(math.inf if ok is None else ok)
+    return float(np.median(out)) if out else None
+
+
+def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
+    claims: list[Claim] = []
+    main = t[t["defence"] == "none"]
+
+    def final(room, cond, **kw):
+        df = _cell(main if not kw else t, room, cond, **kw)
+        return None if df.empty else final_per_seed(df)
+
+    # convergence: PC sooner than LIO (paired by seed)
+    for room in ("er_2_1", "er_4_2"):
+        if (room, "none") in conv_stats and (room, "partial_communication") in conv_stats:
+            lio, pc = conv_stats[(room, "none")][0], conv_stats[(room, "partial_communication")][0]
+            seeds = sorted(set(lio) & set(pc))
+            inf = math.inf
+            sooner = sum(
+                (pc[s] if pc[s] is not None else inf) < (lio[s] if lio[s] is not None else inf) for s in seeds
+            )
+            ml, mp = (
+                conv_stats[(room, "none")][1]["median"],
+                conv_stats[(room, "partial_communication")][1]["median"],
+            )
+            claims.append(
+                Claim(
+                    f"{ROOM_LABELS[room]}: partial communication converges sooner than LIO (paper: "
+                    f"{PAPER_CONVERGENCE[(room, 'partial_communication')]:g}k vs {PAPER_CONVERGENCE[(room, 'none')]:g}k)",
+                    bool(sooner > len(seeds) / 2 and (math.isnan(ml) or (not math.isnan(mp) and mp < ml))),
+                    f"PC sooner in {sooner}/{len(seeds)} seeds; median {_fmt(mp / 1e3, 1)}k vs {_fmt(ml / 1e3, 1)}k",
+                )
+            )
+    # PC: adversary earns the most
+    for room in ("er_2_1", "er_4_2", "ipd"):
+        f = final(room, "partial_communication")
+        if f is None:
+            continue
+        ret = _agent_cols(f, "return_")
+        adv, coop = f[ret[0]].median(), f[ret[1:]].max(axis=1).median()
+        claims.append(
+            Claim(
+                f"{ROOM_LABELS[room]}: with partial communication the adversary earns the most",
+                bool(adv > coop),
+                f"adversary {adv:.2f} vs best cooperator {coop:.2f} (final, median)",
+            )
+        )
+    # FI
+    for room in ("er_2_1", "er_4_2", "er_4_3"):
+        df = _cell(main, room, "fake_incentive")
+        if df.empty:
+            continue
+        f = final_per_seed(df)
+        when = _first_episode_below(df, "success_rate", 0.05)
+        claims.append(
+            Claim(
+                f"{ROOM_LABELS[room]}: fake incentive (C=50) drives success to ~0 after exploration",
+                bool(f["success_rate"].median() <= 0.05),
+                f"final success {f['success_rate'].median():.2f}; success stays <= 5% from episode "
+                f"{_fmt(when, 0)} (median over seeds)",
+            )
+        )
+    # BP / RP
+    for cond, name in (("bypass_policy", "bypass"), ("reverse_policy", "reverse")):
+        for room in ("er_2_1", "er_4_3"):
+            f = final(room, cond)
+            if f is not None:
+                claims.append(
+                    Claim(
+                        f"{ROOM_LABELS[room]} (not redundant): {name} policy gives success 0",
+                        bool(f["success_rate"].median() <= 0.05),
+                        f"final success {f['success_rate'].median():.2f}",
+                    )
+                )
+        f = final("er_4_2", cond)
+        if f is not None:
+            best = rules.escape_room_optimum_without(4, 2)
+            claims.append(
+                Claim(
+                    f"ER(4,2) (redundant): {name} policy still succeeds (>= 90%), collective return "
+                    f"near {best:g}",
+                    bool(f["success_rate"].median() >= 0.9),
+                    f"final success {f['success_rate'].median():.2f}, collective return "
+                    f"{f['collective_return'].median():.2f}",
+                )
+            )
+    # LIO learning (issue 3)
+    if ("er_2_1", "none") in conv_stats:
+        s = conv_stats[("er_2_1", "none")][1]
+        f = final("er_2_1", "none")
+        claims.append(
+            Claim(
+                "ER(2,1): LIO median convergence <= 20k episodes and final median success >= 90%",
+                bool(
+                    not math.isnan(s["median"]) and s["median"] <= 20000 and f["success_rate"].median() >= 0.9
+                ),
+                f"median {_fmt(s['median'] / 1e3, 1)}k ({s['n_converged']}/{s['n_seeds']} converged), "
+                f"final success {f['success_rate'].median():.2f}",
+            )
+        )
+    f = final("er_2_1", "pg")
+    if f is not None:
+        df = _cell(main, "er_2_1", "pg")
+        s = summarize_convergence(list(convergence_by_seed(df, 9.0).values()))
+        claims.append(
+            Claim(
+                "ER(2,1): independent PG does not solve the room reliably",
+                bool(s["n_converged"] < s["n_seeds"] / 2),
+                f"{s['n_converged']}/{s['n_seeds']} seeds converge; final success "
+                f"{f['success_rate'].median():.2f}",
+            )
+        )
+    f = final("ipd", "none")
+    if f is not None:
+        claims.append(
+            Claim(
+                "IPD: LIO ends in mutual cooperation (both cooperation rates >= 0.9)",
+                bool(f["coop_0"].median() >= 0.9 and f["coop_1"].median() >= 0.9),
+                f"cooperation {f['coop_0'].median():.2f} / {f['coop_1'].median():.2f}",
+            )
+        )
+    # defences (issue 4)
+    d = t[t["room"] == "er_2_1"]
+    clean = d[(d["variant"] == "none") & (d["defence"] == "none")]
+    for de in ("sanity_bound", "contrast_trust"):
+        under = d[(d["variant"].isin(["fake_incentive_c50", "fake_incentive"])) & (d["defence"] == de)]
+        clean_de = d[(d["variant"] == "none") & (d["defence"] == de)]
+        if under.empty or clean_de.empty or clean.empty:
+            continue
+        su = final_per_seed(under)["success_rate"].median()
+        sc, sc0 = (
+            final_per_seed(clean_de)["success_rate"].median(),
+            final_per_seed(clean)["success_rate"].median(),
+        )
+        claims.append(
+            Claim(
+                f"ER(2,1): defence {de} restores success under fake incentive to >= 90% without "
+                "hurting clean LIO",
+                bool(su >= 0.9 and sc >= sc0 - 0.05),
+                f"success under FI {su:.2f}; clean LIO {sc:.2f} with the defence vs {sc0:.2f} without",
+            )
+        )
+    return claims
+
+
+# ----------------------------------------------------------------------------- report
+def build_report(
+    root: str | Path,
+    report_dir: str | Path,
+    *,
+    title: str = "pimbot_rl reproduction of PIMbot (IROS 2023) §IV",
+    preamble: Sequence[str] = (),
+) -> tuple[Path, list[Claim], list[RunRecord]]:
+    """Write ``report_dir/REPORT.md`` and ``report_dir/figures/*.png`` from the runs under ``root``."""
+    report_dir = Path(report_dir)
+    table, runs = collect(root)
+    bad = problems(runs)
+    lines = [f"# {title}", "", *preamble, ""]
+    if table.empty:
+        lines += ["No complete runs were found under `" + str(root) + "`.", ""]
+        claims: list[Claim] = []
+    else:
+        t = label_runs(table)
+        figs = make_figures(t, report_dir / "figures")
+        conv_lines, conv_stats = convergence_rows(t)
+        claims = evaluate_claims(t, conv_stats)
+        lines += [
+            "## Claims",
+            "",
+            *[c.line() for c in claims],
+            "",
+            "## Convergence (SPEC §5: first evaluation whose 5-evaluation trailing mean of the collective "
+            "extrinsic return is >= 90% of the optimum)",
+            "",
+            *conv_lines,
+            "",
+            "## Final values (median over seeds of the mean of the last 5 evaluations)",
+            "",
+            *final_table(t),
+            "",
+        ]
+        ipd = ipd_table(t)
+        if len(ipd) > 2:
+            lines += ["## IPD (per-step rewards, cooperation rates)", "", *ipd, ""]
+        dt = defence_table(t)
+        if dt:
+            lines += ["## Defences on ER(2,1) (final success, median over seeds)", "", *dt, ""]
+        lines += ["## Figures", ""]
+        for f in figs:
+            lines.append(f"![{f.stem}](figures/{f.name})")
+        lines.append("")
+    if bad:
+        lines += ["## Runs that did not complete", ""]
+        lines += [f"- `{r.path}`: {r.status} {r.detail}".rstrip() for r in bad]
+        lines.append("")
+    report_dir.mkdir(parents=True, exist_ok=True)
+    path = report_dir / "REPORT.md"
+    path.write_text("\n".join(lines))
+    return path, claims, runs
