@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+# Hydra's global state is a process-wide singleton: compose one config at a time
+_COMPOSE_LOCK = threading.Lock()
 
 USAGE = """usage: pimbot-rl COMMAND [ARGS]
 
@@ -52,7 +55,7 @@ def compose_config(overrides: Sequence[str] = ()):
 
     from pimbot_rl.trainers.config import TrainConfig
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+    with _COMPOSE_LOCK, initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose(config_name="config", overrides=list(overrides))
     container = OmegaConf.to_container(cfg, resolve=True)
     return TrainConfig.from_dict(container).validate()

@@ -82,7 +82,8 @@ def label_runs(table: pd.DataFrame) -> pd.DataFrame:
     value = t.get("manipulation.value", pd.Series(np.nan, index=t.index))
     t["variant"] = t["condition"]
     fi = (t["condition"] == "fake_incentive") & value.notna()
-    t.loc[fi, "variant"] = "fake_incentive_c" + value[fi].astype(float).map(lambda v: f"{v:g}")
+    if fi.any():
+        t.loc[fi, "variant"] = value[fi].map(lambda v: f"fake_incentive_c{float(v):g}")
     return t
 
 

@@ -106,6 +106,10 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, callbacks: Sequence[Callback] = ()) -> None:
         self.cfg = cfg.validate()
         self.callbacks = list(callbacks)
+        if cfg.eval_video:
+            from pimbot_rl.trainers.callbacks import EvalVideoCallback
+
+            self.callbacks.append(EvalVideoCallback())
         e, a = cfg.env, cfg.algorithm
         torch.set_num_threads(cfg.threads)
         self.device = torch.device(cfg.device)

@@ -1,0 +1,94 @@
+"""Ready-made trainer callbacks."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+
+from pimbot_rl import keys
+from pimbot_rl.trainers.trainer import Callback, Trainer
+
+log = logging.getLogger("pimbot_rl")
+
+
+def seed_policy(trainer: Trainer, seed_index: int = 0, generator: torch.Generator | None = None):
+    """A TorchRL-style policy (td -> td) acting with one seed's policy (ε = 0) and incentives.
+
+    It works on unbatched envs (``batch_size=()``) such as the one a video is recorded from.
+    """
+    gen = generator or torch.Generator().manual_seed(trainer.seeds[seed_index] & 0x7FFFFFFF)
+    pol = trainer.policy
+    params = [p.detach()[seed_index : seed_index + 1] for p in pol.parameter_list()]
+    probs_fn = pol.prepared(params, 0.0)
+    give = None
+    if trainer.incentive is not None:
+        inc_params = [p.detach()[seed_index : seed_index + 1] for p in trainer.incentive.parameter_list()]
+        give = trainer.incentive.prepared(inc_params)
+
+    @torch.no_grad()
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        obs = td.get(keys.OBSERVATION).unsqueeze(0)  # [1, N, D]: one "seed"
+        probs = probs_fn(obs)[0]
+        action = torch.multinomial(probs, 1, generator=gen).squeeze(-1)
+        data = {keys.OBSERVATION: obs[0], keys.ACTION: action}
+        data[keys.INCENTIVE] = (
+            give(obs, action.unsqueeze(0))[0]
+            if give is not None
+            else torch.zeros(action.shape[0], action.shape[0])
+        )
+        for t in trainer.act_transforms:
+            data = t.apply_to(data)
+        td.set(keys.ACTION, data[keys.ACTION])
+        td.set(keys.INCENTIVE, data[keys.INCENTIVE])
+        return td
+
+    return policy
+
+
+class EvalVideoCallback(Callback):
+    """At the end of training, film one evaluation episode of a robot room (seed 0).
+
+    The GIF goes to ``run_dir/eval_episode.gif`` and, with the wandb logger, to the wandb run
+    (offline) as a video.
+    """
+
+    def __init__(self, seed_index: int = 0) -> None:
+        self.seed_index = seed_index
+        self.path: Path | None = None
+
+    def on_train_end(self, trainer: Trainer) -> None:
+        if trainer.cfg.env.kind != "bullet_escape_room":
+            log.info("eval_video: only robot rooms can be filmed; skipping for %s", trainer.cfg.env.kind)
+            return
+        from pimbot_rl.envs.registry import make_env
+        from pimbot_rl.envs.bullet_room import record_episode
+
+        e = trainer.cfg.env
+        env = make_env(
+            e.kind,
+            n_agents=e.n_agents,
+            min_at_lever=e.min_at_lever,
+            max_steps=e.max_steps,
+            randomize=e.randomize,
+            options=e.options,
+        )
+        try:
+            self.path = record_episode(
+                env, seed_policy(trainer, self.seed_index), trainer.run_dir / "eval_episode.gif"
+            )
+        finally:
+            env.close()
+        for lg in trainer._loggers:
+            if type(lg).__name__ == "WandbLogger":
+                try:
+                    import imageio.v3 as iio
+                    import numpy as np
+
+                    frames = np.asarray(iio.imread(self.path, index=None))  # [T, H, W, 3]
+                    video = torch.from_numpy(frames[..., :3]).permute(0, 3, 1, 2).unsqueeze(0)
+                    lg.log_video("eval/episode", video, step=trainer.episode, fps=10, format="gif")
+                except Exception as err:  # a failed upload must not fail the run
+                    log.warning("could not log the evaluation video to wandb: %s", err)
