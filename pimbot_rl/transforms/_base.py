@@ -176,6 +176,7 @@ def _normalize(key: NestedKey) -> NestedKey:
 def agent_row(value: torch.Tensor, agent: int) -> torch.Tensor:
     """``[*B, N, N]`` bool mask of row ``agent`` without its diagonal entry."""
     n = value.shape[-1]
+    check_agent(agent, n)
     mask = torch.zeros(n, n, dtype=torch.bool, device=value.device)
     mask[agent] = True
     mask[agent, agent] = False
@@ -185,6 +186,7 @@ def agent_row(value: torch.Tensor, agent: int) -> torch.Tensor:
 def agent_entry(value: torch.Tensor, agent: int, agent_dim: int) -> torch.Tensor:
     """Bool mask selecting agent ``agent`` along ``agent_dim`` (negative) of ``value``'s shape."""
     n = value.shape[agent_dim]
+    check_agent(agent, n)
     mask = torch.zeros(n, dtype=torch.bool, device=value.device)
     mask[agent] = True
     return mask.view(n, *([1] * (-agent_dim - 1)))

@@ -24,7 +24,7 @@ import torch
 from tensordict.utils import NestedKey
 
 from pimbot_rl import keys
-from pimbot_rl.transforms._base import AgentTransform, agent_entry, agent_row
+from pimbot_rl.transforms._base import AgentTransform, agent_entry, agent_row, check_agent
 
 
 class PartialCommunication(AgentTransform):
@@ -64,6 +64,7 @@ class PartialCommunication(AgentTransform):
     def transform_tensor(self, key, value, data):
         if value.shape[-1] == 1:  # per-agent received [*B, N, 1]
             return value.masked_fill(agent_entry(value, self.agent, -2), 0.0)
+        check_agent(self.agent, value.shape[-1])
         column = torch.zeros(value.shape[-2:], dtype=torch.bool, device=value.device)
         column[:, self.agent] = True
         return value.masked_fill(column, 0.0)
@@ -202,6 +203,7 @@ class ReversePolicy(AgentTransform):
     def transform_tensor(self, key, value, data):
         if value.shape[-1] == 1:  # per-agent [*B, N, 1]: reward or objective scale
             return torch.where(agent_entry(value, self.agent, -2), -value, value)
+        check_agent(self.agent, value.shape[-1])
         column = torch.zeros(value.shape[-2:], dtype=torch.bool, device=value.device)
         column[:, self.agent] = True  # what k receives
         return torch.where(column, -value, value)
