@@ -60,6 +60,8 @@ def rollout(
         epsilon: exploration ε of the policy mixture.
         act_transforms: act-time manipulations (bypass, fake incentive, ...), applied to the
             move and incentive before the env sees them; what they produce is what is recorded.
+            Those that rewrite the move run before the incentive function (which sees the
+            executed joint action), the others after it.
         generator: torch generator for cores that randomise their start state.
         policy_params: act with these policy parameters instead of the module's own (θ̂).
         record_extras: which of the core's extra outputs to record (default: all).
@@ -90,24 +92,31 @@ def rollout(
     # one draw per rollout (not per step): a seed's stream must not depend on when the other
     # seeds' episodes end, which decides how many steps this batch runs
     u_all = streams.uniform((core.max_steps, *batch_shape[1:], n))
+    # act-time transforms that rewrite moves run before the incentive function, those that rewrite
+    # incentives after it (both in their given order)
+    move_transforms = [t for t in act_transforms if keys.ACTION in getattr(t, "out_keys", ())]
+    gift_transforms = [t for t in act_transforms if t not in move_transforms]
     for t in range(core.max_steps):
         obs = core.observe(state)
         probs = act_probs(obs)
         action = sample_categorical(probs, u_all[:, t])
+        if move_transforms:
+            # the moves are manipulated first: incentives are a function of the executed joint action
+            executed = apply_act_transforms(move_transforms, {keys.OBSERVATION: obs, keys.ACTION: action})[
+                keys.ACTION
+            ]
+            if executed is not action:
+                intended.append(action)
+            action = executed
         if give is not None:
             inc = give(obs, action)
         else:
             if zeros_inc is None:
                 zeros_inc = torch.zeros((*batch_shape, n, n), device=device)
             inc = zeros_inc
-        if act_transforms:
-            data = apply_act_transforms(
-                act_transforms,
-                {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: inc},
-            )
-            if data[keys.ACTION] is not action:
-                intended.append(action)
-            action, inc = data[keys.ACTION], data[keys.INCENTIVE]
+        if gift_transforms:
+            data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: inc}
+            inc = apply_act_transforms(gift_transforms, data)[keys.INCENTIVE]
         state, out = core.step(state, action, inc)
         steps["obs"].append(obs)
         steps["action"].append(action)

@@ -223,3 +223,20 @@ def test_lio_learns_escape_room_and_beats_pg(tmp_path):
     start, end = results["lio"]
     assert end > start + 3.0 and end > 6.0, results
     assert end > results["pg"][1] + 3.0, results
+
+
+def test_rollout_incentives_are_computed_on_the_executed_action(tmp_path):
+    """Regression: under bypass the incentives sent must follow the executed (not intended) joint action."""
+    from pimbot_rl.trainers.rollout import rollout
+
+    tr = Trainer(_cfg(tmp_path, "bp", n_seeds=3, manipulation={"name": "bypass_policy"}))
+    td = rollout(
+        tr.core, tr.policy, tr.incentive, (3, 4), tr.streams, epsilon=0.5, act_transforms=tr.act_transforms
+    )
+    action = td["agents", "action"]
+    assert bool((action[..., 0] == 1).all())  # the adversary always stays
+    assert bool((td["agents", "intended_action"][..., 0] != 1).any())  # ... although it intended to move
+    with torch.no_grad():
+        expected = tr.incentive(td["agents", "observation"], action)
+    valid = td["valid"]
+    torch.testing.assert_close(td["agents", "incentive"][valid], expected[valid])
