@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 run: $(STAMP)
-	WANDB_MODE=offline $(BIN)/pimbot-rl quickstart
+	WANDB_MODE=offline $(BIN)/pimbot-rl reproduce --quick
 
 test: $(STAMP)
 	WANDB_MODE=offline $(BIN)/python -m pytest -q -n 2 --durations=15
