@@ -120,7 +120,7 @@ def test_beta_zero_leaves_only_the_cost_gradient():
     given = inc.functional(eta, obs, action).abs().sum(-1)  # [S, E, T, N]
     disc = 0.99 ** torch.arange(T, dtype=given.dtype)
     expected = (given * (disc * valid).unsqueeze(-1)).sum() / E
-    assert float(out["loss_cost"]) == pytest.approx(float(expected), rel=1e-10)
+    assert float(out["loss_cost"].detach()) == pytest.approx(float(expected), rel=1e-10)
 
 
 def test_lookahead_is_one_sgd_step_on_loss_actor():
