@@ -61,31 +61,61 @@ def compose_config(overrides: Sequence[str] = ()):
     return TrainConfig.from_dict(container).validate()
 
 
+def train_task(cfg) -> dict:
+    """The Hydra task of ``pimbot-rl train``: one single run, or one job of a multirun.
+
+    In a multirun (see :mod:`pimbot_rl.sweeps`) the default ``run_dir`` is the job's Hydra output
+    directory, a complete run of the same configuration is skipped, an unfinished one resumes,
+    and errors fail only this job (Hydra reports them once the other jobs have run).
+    """
+    from pimbot_rl import sweeps
+    from pimbot_rl.trainers import ConfigError, TrainConfig, Trainer
+    from pimbot_rl.trainers.io import CheckpointError
+    from pimbot_rl.trainers.trainer import RunDirExistsError
+
+    multirun = sweeps.in_multirun()
+    job_dir = sweeps.output_dir()  # where a multirun job records a failure before training
+
+    def fail(message: str, record: bool = True) -> None:
+        if multirun:
+            sweeps.job_failed(message, job_dir if record else None)
+        _fail(message)
+
+    try:
+        container = sweeps.job_container(cfg)
+        job_dir = container.get("run_dir") or job_dir
+        tcfg = TrainConfig.from_dict(container).validate()
+        if multirun and sweeps.prepare_job(tcfg) == "skip":
+            return sweeps.skipped(tcfg)
+        trainer = Trainer(tcfg)
+    except (ConfigError, ValueError) as err:
+        fail(str(err))
+    except sweeps.SweepJobError as err:  # the run directory holds another (or a live) run
+        fail(str(err), record=False)
+    try:
+        result = trainer.train()
+    except (RunDirExistsError, CheckpointError) as err:
+        fail(str(err))
+    except KeyboardInterrupt as err:
+        print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
+        raise SystemExit(130) from None
+    except Exception as err:
+        sweeps.mark_failed(tcfg.run_dir, err)
+        raise
+    _print_summary(result, tcfg)
+    return {"status": "complete", "run_dir": result["run_dir"], "wall_s": result["wall_time_s"]}
+
+
 def _hydra_train(argv: Sequence[str]) -> None:
     import hydra
-    from omegaconf import DictConfig, OmegaConf
 
-    @hydra.main(config_path=str(CONFIG_DIR), config_name="config", version_base=None)
-    def app(cfg: DictConfig) -> None:
-        from pimbot_rl.trainers import ConfigError, TrainConfig, Trainer
-        from pimbot_rl.trainers.io import CheckpointError
-        from pimbot_rl.trainers.trainer import RunDirExistsError
+    from pimbot_rl import sweeps
 
-        try:
-            container = OmegaConf.to_container(cfg, resolve=True)
-            tcfg = TrainConfig.from_dict(container).validate()
-            trainer = Trainer(tcfg)
-        except (ConfigError, ValueError) as err:
-            _fail(str(err))
-        try:
-            result = trainer.train()
-        except (RunDirExistsError, CheckpointError) as err:
-            _fail(str(err))
-        except KeyboardInterrupt as err:
-            print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
-            raise SystemExit(130) from None
-        _print_summary(result, tcfg)
-
+    try:
+        sweeps.require_launcher(sweeps.launcher_choice(argv))
+    except sweeps.MissingLauncherError as err:
+        _fail(str(err))
+    app = hydra.main(config_path=str(CONFIG_DIR), config_name="config", version_base=None)(train_task)
     old = sys.argv
     sys.argv = ["pimbot-rl train", *argv]
     try:

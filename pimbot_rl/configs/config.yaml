@@ -23,9 +23,12 @@ eval_every: ${env.reference.eval_every}
 n_eval: 10
 # checkpoint every this many episodes and at the end
 checkpoint_every: 5000
-# where eval.csv, config.yaml, status.json and checkpoint.pt go
+# where eval.csv, config.yaml, status.json and checkpoint.pt go. In a multirun (-m) this default
+# is replaced by the job's own output dir ${hydra.sweep.dir}/${hydra.sweep.subdir}, so that jobs
+# never share a directory; an explicit run_dir=... always wins (docs/SWEEPS.md)
 run_dir: runs/${env.name}/${algorithm.name}-${manipulation.name}-${defence.name}/seed${seed}x${n_seeds}
-# continue from run_dir/checkpoint.pt; without it an existing run_dir is never overwritten
+# continue from run_dir/checkpoint.pt; without it an existing run_dir is never overwritten.
+# Multirun jobs skip a complete run of the same config and resume an unfinished one by themselves
 resume: false
 # replace an existing run in run_dir (its files are deleted first)
 overwrite: false
@@ -42,8 +45,15 @@ hydra:
   run:
     dir: ${run_dir}
   sweep:
+    # pass a fixed hydra.sweep.dir=... to re-launch a sweep (completed jobs are skipped)
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}
+    # one directory per job named by its overrides (e.g. algorithm.lr_actor=0.001,seed=1): stable
+    # when a sweep is re-launched with more values; hydra.sweep.subdir=${hydra.job.num} numbers them
+    subdir: ${hydra.job.override_dirname}
   output_subdir: .hydra
   job:
     chdir: false
+    config:
+      override_dirname:
+        # fields that do not change the run stay out of the directory names
+        exclude_keys: [run_dir, resume, overwrite, progress, threads, logger, device]

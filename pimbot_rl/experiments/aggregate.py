@@ -6,6 +6,10 @@ finds, joins each ``eval.csv`` row with the run's config fields (flattened, e.g.
 ``env.name``, ``manipulation.value``, ``algorithm.lr_actor``) so that any swept field can be
 grouped on, and reports the runs that failed, were killed or are unfinished — they are
 listed, never silently dropped.
+
+In a Hydra multirun directory every job directory counts, even one where training never
+started (only Hydra's ``.hydra/`` is there: the job failed before training, or is still queued);
+Hydra's ``.hydra/`` and submitit's ``.submitit/`` folders themselves are never taken for runs.
 """
 
 from __future__ import annotations
@@ -113,6 +117,11 @@ def read_run(path: str | Path) -> RunRecord:
         except (pd.errors.ParserError, pd.errors.EmptyDataError, OSError) as err:
             return RunRecord(path, "unreadable", config=config, detail=f"eval.csv: {err}")
     state, detail = _classify(status, df is not None)
+    if status is None and df is None and not config and (path / ".hydra").is_dir():
+        detail = (
+            "Hydra job without a run: it failed before training started or has not started yet "
+            "(see .hydra/overrides.yaml and the job's log)"
+        )
     return RunRecord(
         path,
         state,
@@ -125,16 +134,49 @@ def read_run(path: str | Path) -> RunRecord:
 
 
 def find_run_dirs(root: str | Path) -> list[Path]:
-    """Every directory under ``root`` (itself included) that looks like a run."""
+    """Every directory under ``root`` (itself included) that looks like a run.
+
+    A run has ``status.json``, ``config.yaml`` or ``eval.csv``; a Hydra job directory (one with
+    ``.hydra/``) is a run too, even before training wrote anything. Files inside hidden folders
+    below ``root`` (``.hydra/``, ``.submitit/``, ...) are never runs.
+    """
     root = Path(root)
-    markers = ("status.json", "config.yaml", "eval.csv")
     found = set()
-    for marker in markers:
+    for marker in ("status.json", "config.yaml", "eval.csv", ".hydra"):
         for p in root.rglob(marker):
-            if ".hydra" in p.parts:
+            rel = p.relative_to(root).parts[:-1]
+            if any(part.startswith(".") for part in rel):
+                continue
+            if marker == ".hydra" and not p.is_dir():
                 continue
             found.add(p.parent)
     return sorted(found)
+
+
+def swept_fields(runs: list[RunRecord]) -> list[str]:
+    """The config fields (flattened) that tell the runs apart, e.g. ``["algorithm.lr_actor"]``.
+
+    Of the fields whose value differs between the runs, only those that split the runs into
+    more groups are kept, preferring short names and ``*.name`` (``env.name``, not also the
+    ``env.n_agents`` that comes with it). Fields that do not change what a run computes
+    (``run_dir``, ``progress``, ...) and the seeds are left out: a group summarises over them.
+    """
+    ignore = {"run_dir", "progress", "resume", "overwrite", "threads", "logger", "seed", "seeds"}
+    flat = [
+        {k: json.dumps(v, sort_keys=True, default=str) for k, v in flatten(r.config).items()}
+        for r in runs
+        if r.config
+    ]
+    keys = {k for f in flat for k in f if k not in ignore}
+    varying = [k for k in keys if len({f.get(k) for f in flat}) > 1]
+    chosen: list[str] = []
+    groups = 1
+    for key in sorted(varying, key=lambda k: (k.count("."), not k.endswith(".name"), k)):
+        n = len({tuple(f.get(c) for c in [*chosen, key]) for f in flat})
+        if n > groups:
+            chosen.append(key)
+            groups = n
+    return chosen
 
 
 def collect(root: str | Path, include_incomplete: bool = False) -> tuple[pd.DataFrame, list[RunRecord]]:

@@ -36,7 +36,15 @@ def _git_commit() -> str:
 
 
 def cmd_reproduce(argv: Sequence[str]) -> None:
-    from pimbot_rl.experiments.grid import CONDITIONS, ROOMS, paper_grid, run_grid
+    from pimbot_rl.experiments.grid import (
+        CONDITIONS,
+        HYDRA_LAUNCHERS,
+        LAUNCHERS,
+        ROOMS,
+        paper_grid,
+        run_grid,
+        run_grid_hydra,
+    )
     from pimbot_rl.experiments.report import build_report
 
     p = argparse.ArgumentParser(
@@ -56,7 +64,29 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         "--out", default=None, help="root of the runs (default runs/reproduce or runs/reproduce-quick)"
     )
     p.add_argument("--report-dir", default="report", help="where REPORT.md and figures/ go (default: report)")
-    p.add_argument("--workers", type=int, default=None, help="parallel jobs (default: one per core)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel jobs (default: one per core; local, joblib and submitit_local)",
+    )
+    p.add_argument(
+        "--launcher",
+        choices=LAUNCHERS,
+        default="local",
+        help="how the jobs run: local (default: subprocesses, one per core), or as one Hydra multirun "
+        "through a launcher plugin (pip install 'pimbot-rl[sweeps]'): joblib (local processes), "
+        "submitit_local (submitit on this machine), submitit_slurm (a SLURM array, "
+        "hydra/launcher=slurm; see docs/SWEEPS.md)",
+    )
+    p.add_argument(
+        "--hydra-override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a Hydra override for the launcher, repeatable, e.g. hydra.launcher.partition=gpu "
+        "hydra.launcher.timeout_min=240 (needs --launcher other than local)",
+    )
     p.add_argument(
         "--rooms", nargs="+", default=list(ROOMS), choices=["er_2_1", "er_3_2", "er_4_2", "er_4_3", "ipd"]
     )
@@ -72,6 +102,18 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
     seeds = args.seeds or (QUICK["n_seeds"] if args.quick else 10)
     if episodes < 1 or seeds < 1:
         p.error("--episodes and --seeds must be >= 1")
+    if args.hydra_override and args.launcher == "local":
+        p.error("--hydra-override needs --launcher joblib, submitit_local or submitit_slurm")
+    bad = [o for o in args.hydra_override if not o.lstrip("+~").startswith(("hydra.", "hydra/"))]
+    if bad:
+        p.error(f"--hydra-override takes Hydra settings (hydra.KEY=VALUE or hydra/GROUP=NAME), got {bad}")
+    if args.launcher != "local" and not args.report_only and not args.list:
+        from pimbot_rl import sweeps
+
+        try:
+            sweeps.require_launcher(HYDRA_LAUNCHERS[args.launcher])
+        except sweeps.MissingLauncherError as err:
+            p.error(str(err))
     root = Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
     jobs = paper_grid(
         args.rooms,
@@ -88,7 +130,12 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
     label = "QUICK RUN (not the paper's protocol): " if args.quick else ""
     print(f"{label}{len(jobs)} jobs, {seeds} seeds x {episodes} episodes each -> {root}")
     t0 = time.perf_counter()
-    results = [] if args.report_only else run_grid(jobs, root, args.workers)
+    if args.report_only:
+        results = []
+    elif args.launcher == "local":
+        results = run_grid(jobs, root, args.workers)
+    else:
+        results = run_grid_hydra(jobs, root, args.launcher, args.hydra_override, args.workers)
     wall = time.perf_counter() - t0
     failed = [r for r in results if r["status"] not in ("ok", "reused")]
     cmd = "pimbot-rl reproduce " + " ".join(argv)
@@ -116,6 +163,7 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         f"- command: `{cmd.strip()}`",
         f"- code: commit `{_git_commit()}`",
         ran,
+        f"- launcher: {args.launcher}",
         f"- runs: `{root}`",
     ]
     path, claims, _ = build_report(root, args.report_dir, preamble=preamble)
@@ -129,7 +177,7 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
 
 
 def cmd_aggregate(argv: Sequence[str]) -> None:
-    from pimbot_rl.experiments.aggregate import collect, problems, write_table
+    from pimbot_rl.experiments.aggregate import collect, problems, swept_fields, write_table
     from pimbot_rl.experiments.report import build_report, final_per_seed
 
     p = argparse.ArgumentParser(
@@ -148,7 +196,8 @@ def cmd_aggregate(argv: Sequence[str]) -> None:
         "--group-by",
         nargs="*",
         default=None,
-        help="config fields to summarise by, e.g. algorithm.lr_actor manipulation.name",
+        help="config fields to summarise by, e.g. algorithm.lr_actor manipulation.name (default: the "
+        "fields whose value differs between the runs; --group-by alone: no summary)",
     )
     p.add_argument("--include-incomplete", action="store_true", help="also keep rows of unfinished runs")
     args = p.parse_args(list(argv))
@@ -163,23 +212,48 @@ def cmd_aggregate(argv: Sequence[str]) -> None:
     )
     for r in problems(runs):
         print(f"  {r.status.upper()}: {r.path} {r.detail}".rstrip())
-    if args.group_by and not table.empty:
-        missing = [g for g in args.group_by if g not in table.columns]
+    group_by = args.group_by
+    if group_by is None:  # default: the fields the sweep varied
+        group_by = swept_fields([r for r in runs if r.status == "complete"])
+    summary: list[str] = []
+    if group_by and not table.empty:
+        missing = [g for g in group_by if g not in table.columns]
         if missing:
             p.error(
                 f"unknown field(s) {missing}; e.g. {', '.join(sorted(c for c in table.columns if '.' in c)[:8])}"
             )
-        rows = []
-        for key, g in table.groupby(args.group_by, dropna=False):
-            f = final_per_seed(g)
-            rows.append((key, f["success_rate"].median(), f["collective_return"].median(), len(f)))
-        print("group | final success (median) | collective return (median) | seeds")
-        for key, s, c, n in rows:
-            print(f"{key} | {s:.2f} | {c:.2f} | {n}")
-    path, _, _ = build_report(root, args.report_dir or root / "report", title=f"pimbot_rl runs under {root}")
+        summary = sweep_summary(table, group_by, final_per_seed)
+        print(f"by {', '.join(group_by)} (final = mean of the last evaluations per seed, median over seeds):")
+        print("\n".join(summary))
+    preamble = []
+    if summary:
+        preamble = [f"## Sweep summary by {', '.join(f'`{g}`' for g in group_by)}", "", *summary, ""]
+    path, _, _ = build_report(
+        root, args.report_dir or root / "report", title=f"pimbot_rl runs under {root}", preamble=preamble
+    )
     print(f"report: {path}")
     if any(r.status in ("failed", "killed", "stale", "unreadable") for r in runs):
         raise SystemExit(1)
+
+
+def sweep_summary(table, group_by: Sequence[str], final_per_seed) -> list[str]:
+    """Markdown rows: per group, the median over (run, seed) of the final success and return."""
+    import pandas as pd
+
+    header = [*group_by, "runs", "seeds", "final success (median)", "collective return (median)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for key, g in table.groupby(list(group_by), dropna=False, sort=True):
+        key = key if isinstance(key, tuple) else (key,)
+        finals = pd.concat([final_per_seed(rg) for _, rg in g.groupby("run_dir")], ignore_index=True)
+        cells = [f"{k:g}" if isinstance(k, float) else str(k) for k in key]
+        cells += [
+            str(g["run_dir"].nunique()),
+            str(len(finals)),
+            f"{finals['success_rate'].median():.2f}",
+            f"{finals['collective_return'].median():.2f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def cmd_evaluate(argv: Sequence[str]) -> None:

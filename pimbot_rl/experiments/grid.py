@@ -4,7 +4,9 @@ Every job is a normal ``pimbot-rl train`` run (10 vectorised seeds in one proces
 own run directory under the output root; a directory whose run completed with the same
 configuration is reused, so an interrupted ``reproduce`` continues where it stopped.
 Independent jobs run in parallel, one per core, each with one torch thread (no
-oversubscription).
+oversubscription): as subprocesses of a thread pool (:func:`run_grid`, ``--launcher local``) or
+as the jobs of one Hydra multirun through a launcher plugin (:func:`run_grid_hydra`: joblib,
+submitit locally, or a SLURM array), each with the same run directory layout.
 """
 
 from __future__ import annotations
@@ -188,3 +190,107 @@ def run_grid(jobs: Sequence[Job], root: Path, workers: int | None = None, echo=p
             results.append(res)
             echo(f"[{i}/{len(jobs)}] {res['job']}: {res['status']} ({res['wall_s']:.0f} s)")
     return results
+
+
+#: ``reproduce --launcher`` choices; ``local`` is :func:`run_grid`, the others :func:`run_grid_hydra`
+LAUNCHERS = ("local", "joblib", "submitit_local", "submitit_slurm")
+#: the hydra/launcher preset each launcher uses (``slurm``: submitit_slurm with our defaults,
+#: pimbot_rl/configs/hydra/launcher/slurm.yaml)
+HYDRA_LAUNCHERS = {"joblib": "joblib", "submitit_local": "submitit_local", "submitit_slurm": "slurm"}
+
+
+def _ordered(jobs: Sequence[Job]) -> list[Job]:
+    # longest first: the 4-agent rooms, then the rest, so parallel workers finish together
+    return sorted(jobs, key=lambda j: (0 if ("er_4" in j.name) else 1, j.name))
+
+
+def hydra_job_overrides(job: Job, root: Path) -> list[str]:
+    """The overrides of ``job`` as one multirun job: its run directory is the grid's
+    ``root/runs/NAME`` (also the job's Hydra output directory, so ``.hydra/`` and the job log
+    land next to ``eval.csv``)."""
+    return [*job.overrides, f"run_dir={job.run_dir(root)}", "threads=1", f"hydra.sweep.subdir={job.name}"]
+
+
+def run_grid_hydra(
+    jobs: Sequence[Job],
+    root: Path,
+    launcher: str,
+    hydra_overrides: Sequence[str] = (),
+    workers: int | None = None,
+    echo=print,
+) -> list[dict]:
+    """Run ``jobs`` as one Hydra multirun through ``launcher`` (joblib, submitit_local, submitit_slurm).
+
+    Complete runs are reused without being submitted. Every other job runs the same task as
+    ``pimbot-rl train -m`` (an unfinished run resumes, see :mod:`pimbot_rl.sweeps`), with
+    ``hydra.sweep.dir=root/runs`` and the job's name as ``hydra.sweep.subdir``, so the layout is
+    the one of :func:`run_grid` and :func:`~pimbot_rl.experiments.report.build_report` reads it
+    unchanged. ``hydra_overrides`` are passed to Hydra (e.g. ``hydra.launcher.partition=gpu``).
+    ``workers``: joblib's ``n_jobs``; with submitit_local, how many jobs run at once (it has no
+    limit of its own); ignored on SLURM (use ``hydra.launcher.array_parallelism``).
+    """
+    from pimbot_rl import sweeps
+
+    if launcher not in HYDRA_LAUNCHERS:
+        raise ValueError(f"launcher must be one of {sorted(HYDRA_LAUNCHERS)}, got {launcher!r}")
+    root = Path(root).resolve()
+    preset = HYDRA_LAUNCHERS[launcher]
+    sweeps.require_launcher(preset)
+    results: list[dict] = []
+    todo: list[Job] = []
+    for job in _ordered(jobs):
+        if _complete(job.run_dir(root), job.overrides):
+            results.append({"job": job.name, "status": "reused", "wall_s": 0.0})
+            echo(f"[{len(results)}/{len(jobs)}] {job.name}: reused (0 s)")
+        else:
+            todo.append(job)
+    if not todo:
+        return results
+    overrides = [f"hydra/launcher={preset}", f"hydra.sweep.dir={root / 'runs'}"]
+    if launcher == "joblib" and workers:
+        overrides.append(f"hydra.launcher.n_jobs={workers}")
+    overrides += list(hydra_overrides)
+    chunk = len(todo)
+    if launcher == "submitit_local":
+        chunk = max(1, workers or os.cpu_count() or 1)
+    echo(f"launching {len(todo)} job(s) through hydra/launcher={preset} -> {root / 'runs'}")
+    for start in range(0, len(todo), chunk):
+        batch = todo[start : start + chunk]
+        returns: list = []
+        launch_error = None
+        t0 = time.perf_counter()
+        try:
+            returns = sweeps.launch(
+                overrides,
+                [hydra_job_overrides(j, root) for j in batch],
+                initial_job_idx=start,
+                save_to=root / "runs" / "multirun.yaml",
+            )
+        except Exception as err:  # e.g. submitit: a job process died; the others may be complete
+            launch_error = (
+                f"{type(err).__name__}: {str(err).strip().splitlines()[-1] if str(err).strip() else ''}"
+            )
+            echo(f"launcher error: {launch_error}")
+        wall = time.perf_counter() - t0
+        for i, job in enumerate(batch):
+            res = _job_result(job, root, returns[i] if i < len(returns) else None, launch_error, wall)
+            results.append(res)
+            echo(f"[{len(results)}/{len(jobs)}] {res['job']}: {res['status']} ({res['wall_s']:.0f} s)")
+    return results
+
+
+def _job_result(job: Job, root: Path, ret, launch_error: str | None, wall: float) -> dict:
+    """One job's entry of ``jobs.json`` from Hydra's JobReturn (or, without one, from the disk)."""
+    if ret is not None:
+        from hydra.core.utils import JobStatus
+
+        if ret.status == JobStatus.COMPLETED:
+            value = ret.return_value if isinstance(ret.return_value, dict) else {}
+            status = "reused" if value.get("status") == "skipped" else "ok"
+            return {"job": job.name, "status": status, "wall_s": float(value.get("wall_s", 0.0))}
+        err = getattr(ret, "_return_value", None)
+        reason = f"{type(err).__name__}: {err}" if err is not None else "unknown error"
+        return {"job": job.name, "status": f"failed ({reason})", "wall_s": 0.0}
+    if _complete(job.run_dir(root), job.overrides):
+        return {"job": job.name, "status": "ok", "wall_s": wall}
+    return {"job": job.name, "status": f"failed ({launch_error or 'no result'})", "wall_s": wall}
