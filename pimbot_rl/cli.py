@@ -11,7 +11,11 @@ command               what it does
 ``demo``              build each env and run a batched random rollout
 ====================  =================================================================
 
-Errors in the configuration are reported as one line naming the field, with exit code 2.
+Errors in the configuration (unknown keys, wrong types, out-of-range values, unknown presets,
+malformed override syntax) are reported as one line naming the field, with exit code 2, never
+a traceback. ``train`` exits 3 when training diverged (NaN/inf: ``status.json`` says
+``failed``, the last good checkpoint is kept), and 130 / 143 after SIGINT / SIGTERM (a final
+checkpoint is written first; ``resume=true`` continues bit-identically).
 """
 
 from __future__ import annotations
@@ -43,9 +47,62 @@ class UsageError(Exception):
     """Bad command-line usage (exit code 2, message without traceback)."""
 
 
+#: exit code of ``train`` when the run diverged (NonFiniteError)
+EXIT_NONFINITE = 3
+
+
 def _fail(message: str, code: int = 2) -> None:
-    print(f"pimbot-rl: error: {message}", file=sys.stderr)
+    print(f"pimbot-rl: error: {one_line(message)}", file=sys.stderr)
     raise SystemExit(code)
+
+
+_NOISE_PREFIXES = (
+    "object_type=",
+    "See https://hydra.cc",
+    "Set the environment variable HYDRA_FULL_ERROR",
+    "Traceback (most recent call last)",
+)
+
+
+def one_line(message: object) -> str:
+    """Collapse a (Hydra / OmegaConf / argparse) error message into one readable line.
+
+    ``full_key: x`` lines become ``(full_key: x)``, option lists (``Available options in
+    'env':`` followed by one option per line) become comma-separated, and Hydra's hints about
+    stack traces and its config search path are dropped.
+    """
+    lines = [ln.strip() for ln in str(message).splitlines()]
+    parts: list[str] = []
+    listing: list[str] | None = None
+    for ln in lines:
+        if not ln:
+            listing = None
+            continue
+        if ln.startswith("Config search path"):
+            break
+        if ln.startswith(_NOISE_PREFIXES):
+            continue
+        if ln.startswith("full_key:") and parts:
+            parts[-1] += f" ({ln})"
+            continue
+        if listing is not None:
+            listing.append(ln)
+            continue
+        parts.append(ln)
+        if ln.endswith(":"):
+            listing = []
+            parts[-1] = ln[:-1]
+            parts.append(listing)  # type: ignore[arg-type]
+    out = []
+    for part in parts:
+        if isinstance(part, list):
+            if part and out:
+                out[-1] += ": " + ", ".join(part)
+        elif part:
+            out.append(part)
+    text = "; ".join(o.rstrip(".") if i < len(out) - 1 else o for i, o in enumerate(out))
+    text = text or type(message).__name__
+    return text.replace("\t", " ")
 
 
 def compose_config(overrides: Sequence[str] = ()):
@@ -98,7 +155,7 @@ def train_task(cfg) -> dict:
         fail(str(err))
     except KeyboardInterrupt as err:
         print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
-        raise SystemExit(130) from None
+        raise SystemExit(128 + getattr(err, "signum", 2)) from None  # 130 SIGINT, 143 SIGTERM
     except Exception as err:
         sweeps.mark_failed(tcfg.run_dir, err)
         raise
@@ -115,13 +172,80 @@ def _hydra_train(argv: Sequence[str]) -> None:
         sweeps.require_launcher(sweeps.launcher_choice(argv))
     except sweeps.MissingLauncherError as err:
         _fail(str(err))
-    app = hydra.main(config_path=str(CONFIG_DIR), config_name="config", version_base=None)(train_task)
-    old = sys.argv
+    _check_train_flags(argv)
+    app = hydra.main(config_path=str(CONFIG_DIR), config_name="config", version_base=None)(
+        _marked_task(train_task)
+    )
+    old = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
     sys.argv = ["pimbot-rl train", *argv]
+    # Hydra then raises its errors instead of printing them (with tracebacks, over many lines)
+    os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
         app()
+    except Exception as err:
+        _report_train_error(err)
     finally:
-        sys.argv = old
+        sys.argv = old[0]
+        if old[1] is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = old[1]
+
+
+def _check_train_flags(argv: Sequence[str]) -> None:
+    """Parse Hydra's command-line flags first, so a bad flag is one line, not argparse's usage."""
+    try:
+        from hydra._internal.utils import get_args_parser
+    except ImportError:  # pragma: no cover - Hydra's internals moved: Hydra reports it itself
+        return
+    parser = get_args_parser()
+    parser.error = lambda message: _fail(f"train: {message} (see pimbot-rl train --help)")  # type: ignore[method-assign]
+    parser.parse_args(list(argv))
+
+
+def _marked_task(task):
+    """Mark exceptions raised by the task itself (training), to tell them from Hydra's own."""
+    import functools
+
+    @functools.wraps(task)
+    def wrapper(cfg):
+        try:
+            return task(cfg)
+        except Exception as err:
+            from pimbot_rl import sweeps
+            from pimbot_rl.trainers.trainer import NonFiniteError
+
+            if isinstance(err, NonFiniteError) and not sweeps.in_multirun():
+                # here, not after Hydra: it would log "Error executing job ..." first
+                _fail(f"training failed: {err}", EXIT_NONFINITE)
+            err._pimbot_task = True  # type: ignore[attr-defined]
+            raise
+
+    return wrapper
+
+
+def _report_train_error(err: Exception) -> None:
+    """One line (and an exit code) for every error of ``train`` but real bugs in the training."""
+    from hydra.errors import CompactHydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    trainer = sys.modules.get("pimbot_rl.trainers.trainer")  # (a config error never imports torch)
+    if trainer is not None and isinstance(err, trainer.NonFiniteError):
+        _fail(f"training failed: {err}", EXIT_NONFINITE)
+    if not getattr(err, "_pimbot_task", False) or isinstance(err, OmegaConfBaseException):
+        # Hydra's parsing / composition / launcher errors: usage errors
+        message = one_line(err)
+        cause = err.__cause__
+        if isinstance(cause, OmegaConfBaseException):
+            detail = str(cause).strip().splitlines()[0] if str(cause).strip() else ""
+            if detail and detail not in message:
+                head, sep, tail = message.partition("; ")
+                message = f"{head} ({detail}){sep}{tail}"
+        _fail(message)
+    if isinstance(err, CompactHydraException):  # a multirun job failed (already reported)
+        print(f"pimbot-rl: {one_line(err)}", file=sys.stderr)
+        raise SystemExit(1)
+    raise err  # a bug in the training code: keep its traceback
 
 
 def _print_summary(result: dict, cfg) -> None:
@@ -242,6 +366,26 @@ def main(argv: Sequence[str] | None = None) -> None:
         commands[cmd](rest)
     except UsageError as err:
         _fail(str(err))
+    except KeyboardInterrupt as err:  # quickstart & co. (train handles its own)
+        print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
+        raise SystemExit(128 + getattr(err, "signum", 2)) from None
+    except Exception as err:
+        # look the error classes up only if their (torch-importing) modules were loaded
+        known = []
+        for module, name in (
+            ("config", "ConfigError"),
+            ("io", "CheckpointError"),
+            ("trainer", "RunDirExistsError"),
+        ):
+            mod = sys.modules.get(f"pimbot_rl.trainers.{module}")
+            if mod is not None:
+                known.append(getattr(mod, name))
+        trainer = sys.modules.get("pimbot_rl.trainers.trainer")
+        if trainer is not None and isinstance(err, trainer.NonFiniteError):
+            _fail(f"training failed: {err}", EXIT_NONFINITE)
+        if known and isinstance(err, tuple(known)):
+            _fail(str(err))
+        raise
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,6 +15,7 @@ Both paths run the same code, so an env and a trainer can never disagree on the 
 from __future__ import annotations
 
 import abc
+import operator
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -146,11 +147,22 @@ class SocialDilemmaEnv(EnvBase):
         device: torch.device | str = "cpu",
         validate_inputs: bool = True,
     ) -> None:
-        if isinstance(batch_size, int):
+        if isinstance(batch_size, int) and not isinstance(batch_size, bool):
             batch_size = (batch_size,)
+        if isinstance(batch_size, (str, bytes, bool)) or not hasattr(batch_size, "__iter__"):
+            raise ValueError(f"batch_size must be an int or a sequence of ints, got {batch_size!r}")
+        batch_size = tuple(batch_size)
+        try:
+            if any(isinstance(b, bool) for b in batch_size):
+                raise TypeError
+            batch_size = tuple(operator.index(b) for b in batch_size)  # ints (numpy/torch ones too)
+        except TypeError:
+            raise ValueError(f"batch_size must contain only ints, got {batch_size!r}") from None
         batch_size = torch.Size(batch_size)
         if any(b < 1 for b in batch_size):
             raise ValueError(f"batch_size must contain only positive sizes, got {tuple(batch_size)}")
+        if not isinstance(validate_inputs, bool):
+            raise ValueError(f"validate_inputs must be True or False, got {validate_inputs!r}")
         super().__init__(batch_size=batch_size, device=device)
         self.core = core
         self.n_agents = core.n_agents

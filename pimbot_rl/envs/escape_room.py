@@ -59,6 +59,8 @@ class EscapeRoomCore(GameCore):
         self.n_agents = n_agents
         self.min_at_lever = min_at_lever
         self.max_steps = _check_int("max_steps", max_steps, 1)
+        if isinstance(randomize, (str, bytes)) or randomize not in (True, False):
+            raise ValueError(f"randomize must be True or False, got {randomize!r}")
         self.randomize = bool(randomize)
         self.obs_dim = rules.escape_room_obs_dim(n_agents)
 

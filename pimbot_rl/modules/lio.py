@@ -13,6 +13,7 @@ Parameters are independent per agent and per seed (:class:`~pimbot_rl.modules.ml
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -23,7 +24,7 @@ from torchrl.modules.tensordict_module.exploration import ExplorationType
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
-from pimbot_rl.modules.mlp import AgentMLP, PreparedMLP, agent_mlp
+from pimbot_rl.modules.mlp import AgentMLP, PreparedMLP, agent_mlp, check_size
 
 
 def mixture_probs(logits: torch.Tensor, epsilon: torch.Tensor | float) -> torch.Tensor:
@@ -63,6 +64,9 @@ class PolicyNet(nn.Module):
         generators: Sequence[torch.Generator] | None = None,
     ) -> None:
         super().__init__()
+        check_size("n_actions", n_actions)
+        if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be a number in [0, 1], got {epsilon!r}")
         self.mlp = AgentMLP(obs_dim, hidden, n_actions, n_agents, param_shape, generators=generators)
         self.n_actions = int(n_actions)
         self.n_agents = int(n_agents)
@@ -167,8 +171,15 @@ class IncentiveNet(nn.Module):
         generators: Sequence[torch.Generator] | None = None,
     ) -> None:
         super().__init__()
-        if not r_max > 0:
-            raise ValueError(f"r_max must be > 0, got {r_max}")
+        if (
+            isinstance(r_max, bool)
+            or not isinstance(r_max, (int, float))
+            or not math.isfinite(r_max)
+            or not r_max > 0
+        ):
+            raise ValueError(f"r_max must be a finite number > 0, got {r_max!r}")
+        for name, v in (("obs_dim", obs_dim), ("n_actions", n_actions), ("n_agents", n_agents)):
+            check_size(name, v)
         in_dim = obs_dim + (n_agents - 1) * n_actions
         self.mlp = AgentMLP(
             in_dim, hidden, n_agents, n_agents, param_shape, out_bias=False, generators=generators

@@ -139,10 +139,15 @@ class AgentMLP(nn.Module):
     ) -> None:
         super().__init__()
         for name, v in (("in_features", in_features), ("out_features", out_features), ("n_agents", n_agents)):
-            if int(v) < 1:
-                raise ValueError(f"{name} must be >= 1, got {v}")
-        if any(int(h) < 1 for h in hidden):
-            raise ValueError(f"hidden sizes must be >= 1, got {list(hidden)}")
+            check_size(name, v)
+        if isinstance(hidden, (str, bytes)) or not hasattr(hidden, "__iter__"):
+            raise ValueError(f"hidden must be a sequence of layer sizes, got {hidden!r}")
+        for h in hidden:
+            check_size("hidden sizes", h)
+        if isinstance(param_shape, (str, bytes)) or not hasattr(param_shape, "__iter__"):
+            raise ValueError(f"param_shape must be a sequence of sizes, e.g. (n_seeds,), got {param_shape!r}")
+        for d in param_shape:
+            check_size("param_shape entries", d)
         self.in_features = int(in_features)
         self.out_features = int(out_features)
         self.hidden = tuple(int(h) for h in hidden)
@@ -195,3 +200,18 @@ class AgentMLP(nn.Module):
             f"in={self.in_features}, hidden={self.hidden}, out={self.out_features}, "
             f"n_agents={self.n_agents}, param_shape={self.param_shape}, out_bias={self.out_bias}"
         )
+
+
+def check_size(name: str, value, minimum: int = 1) -> int:
+    """An integer size ``>= minimum`` (Python or numpy/torch integer, never a float or bool)."""
+    import operator
+
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    try:
+        v = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}") from None
+    if v < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {v}")
+    return v

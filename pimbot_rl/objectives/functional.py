@@ -94,3 +94,17 @@ def sgd_step(
 ) -> list[torch.Tensor]:
     """``θ + lr · scale · g`` for every tensor (gradient *ascent* on an objective)."""
     return [p + (lr * scale) * g for p, g in zip(params, grads)]
+
+
+def check_coefficients(**values) -> None:
+    """Validate loss hyperparameters: finite real numbers, ``gamma`` in [0, 1], the rest >= 0."""
+    import math
+
+    for name, v in values.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if name == "gamma":
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"gamma must be in [0, 1], got {v}")
+        elif v < 0:
+            raise ValueError(f"{name} must be >= 0, got {v}")

@@ -171,14 +171,9 @@ class LIOLoss(LossModule):
         separate_givers: bool | None = None,
     ) -> None:
         super().__init__()
-        if not lookahead_lr >= 0:
-            raise ValueError(f"lookahead_lr must be >= 0, got {lookahead_lr}")
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-        if not entropy_coeff >= 0:
-            raise ValueError(f"entropy_coeff must be >= 0, got {entropy_coeff}")
-        if not cost_coeff >= 0:
-            raise ValueError(f"cost_coeff must be >= 0, got {cost_coeff}")
+        F.check_coefficients(
+            lookahead_lr=lookahead_lr, gamma=gamma, entropy_coeff=entropy_coeff, cost_coeff=cost_coeff
+        )
         self.policy_net: PolicyNet = find_submodule(actor_network, PolicyNet)
         self.incentive_net: IncentiveNet = find_submodule(incentive_network, IncentiveNet)
         if self.policy_net.n_agents != self.incentive_net.n_agents:

@@ -72,10 +72,7 @@ class PGLoss(LossModule):
         learn_transforms: Sequence[Transform] = (),
     ) -> None:
         super().__init__()
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-        if not entropy_coeff >= 0:
-            raise ValueError(f"entropy_coeff must be >= 0, got {entropy_coeff}")
+        F.check_coefficients(gamma=gamma, entropy_coeff=entropy_coeff)
         self.policy_net: PolicyNet = find_submodule(actor_network, PolicyNet)
         self.convert_to_functional(actor_network, "actor_network")
         self.gamma = float(gamma)

@@ -144,6 +144,8 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Build from nested dicts (e.g. a resolved Hydra config); unknown fields are errors."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"config: expected a mapping of fields, got {type(data).__name__}")
         data = dict(data)
         data.pop("hydra", None)
         env = _build(EnvConfig, data.pop("env", {}) or {}, "env")
@@ -164,6 +166,12 @@ class TrainConfig:
     def validate(self) -> TrainConfig:
         """Check every field; raise :class:`ConfigError` naming the first bad one."""
         e, a = self.env, self.algorithm
+        if not isinstance(e, EnvConfig):
+            raise ConfigError(f"env: expected an EnvConfig (or a mapping), got {e!r}")
+        if not isinstance(a, AlgorithmConfig):
+            raise ConfigError(f"algorithm: expected an AlgorithmConfig (or a mapping), got {a!r}")
+        if not isinstance(e.name, str) or not e.name:
+            raise ConfigError(f"env.name: expected a non-empty string, got {e.name!r}")
         _choice("env.kind", e.kind, ENV_KINDS)
         _int("env.max_steps", e.max_steps, 1)
         if e.kind == "ipd":
@@ -181,8 +189,11 @@ class TrainConfig:
                 rules.validate_escape_room(e.n_agents, e.min_at_lever)
             except ValueError as err:  # pragma: no cover - covered by the checks above
                 raise ConfigError(f"env: {err}") from err
-        if not isinstance(e.options, dict):
-            raise ConfigError(f"env.options: expected a mapping, got {e.options!r}")
+        _bool("env.randomize", e.randomize)
+        for name in ("options", "reference"):
+            value = getattr(e, name)
+            if not isinstance(value, dict) or any(not isinstance(k, str) for k in value):
+                raise ConfigError(f"env.{name}: expected a mapping with string keys, got {value!r}")
         _choice("algorithm.name", a.name, ALGORITHMS)
         for name in ("policy_hidden", "incentive_hidden"):
             sizes = getattr(a, name)
@@ -201,6 +212,7 @@ class TrainConfig:
         _unit("algorithm.epsilon_start", a.epsilon_start)
         _unit("algorithm.epsilon_end", a.epsilon_end)
         _int("algorithm.epsilon_div", a.epsilon_div, 1)
+        _bool("algorithm.lookahead_models_adversary", a.lookahead_models_adversary)
         if a.separate_givers is not None and not isinstance(a.separate_givers, bool):
             raise ConfigError(
                 f"algorithm.separate_givers: expected true, false or null, got {a.separate_givers!r}"
@@ -218,6 +230,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, dict) or not isinstance(value.get("name"), str):
                 raise ConfigError(f"{name}: expected a mapping with a string 'name', got {value!r}")
+            if any(not isinstance(k, str) for k in value):
+                raise ConfigError(f"{name}: argument names must be strings, got {sorted(map(repr, value))}")
         if self.seeds is not None:
             if (
                 not isinstance(self.seeds, (list, tuple))
@@ -247,8 +261,7 @@ class TrainConfig:
         for name in ("resume", "overwrite", "progress", "eval_video"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}: expected true or false, got {getattr(self, name)!r}")
-        if not isinstance(self.device, str):
-            raise ConfigError(f"device: expected a string, got {self.device!r}")
+        _device("device", self.device)
         return self
 
 
@@ -272,9 +285,35 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
         raise ConfigError(f"{name}: must be one of {', '.join(choices)}; got {value!r}")
 
 
+def _bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name}: expected true or false, got {value!r}")
+
+
+def _device(name: str, value: Any) -> None:
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{name}: expected a torch device string such as 'cpu' or 'cuda:0', got {value!r}")
+    import torch
+
+    try:
+        dev = torch.device(value)
+    except (RuntimeError, ValueError):
+        raise ConfigError(
+            f"{name}: not a torch device: {value!r} (accepted: 'cpu', 'cuda', 'cuda:N', 'mps')"
+        ) from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{name}: {value!r} was asked for but CUDA is not available here; use device=cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(
+            f"{name}: {value!r} does not exist (this machine has {torch.cuda.device_count()} CUDA devices)"
+        )
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"{name}: 'mps' was asked for but is not available here; use device=cpu")
+
+
 def _int(name: str, value: Any, minimum: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        raise ConfigError(f"{name}: expected an integer, got {value!r} ({type(value).__name__})")
     if value < minimum:
         raise ConfigError(f"{name}: must be >= {minimum}, got {value}")
 

@@ -6,18 +6,27 @@
 * :class:`EvalCSV` appends whole rows with one ``write`` + ``flush`` + ``fsync`` and, when a
   run resumes, drops a torn last line and every row past the checkpoint.
 * :func:`load_checkpoint` uses ``torch.load(weights_only=True)`` — no code is ever executed —
-  and turns any failure into a :class:`CheckpointError` naming the file.
+  after checking that the file is a torch zip archive whose members all pass their CRC32
+  check (a flipped bit is an error, never a silently different parameter), and turns any
+  failure into a :class:`CheckpointError` naming the file.
+* :class:`RunLock` is an advisory ``flock`` on ``run_dir/.lock`` held while a run trains, so a
+  second process can never write into (or delete) a run that is still going; the kernel
+  releases it when the process dies, even by SIGKILL.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import os
+import re
 import socket
 import tempfile
 import time
+import warnings
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -72,28 +81,84 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint`, safely.
 
+    Nothing in the file is ever executed: it must be a torch zip archive (checked before torch
+    sees it), every member must pass its CRC32 check, and it is read with
+    ``torch.load(weights_only=True)``, which refuses pickled code and classes.
+
     Raises:
-        CheckpointError: naming ``path`` if it is missing, unreadable, truncated, corrupt,
-            not a pimbot_rl checkpoint or of an unknown format.
+        CheckpointError: naming ``path`` if it is missing, unreadable, empty, truncated,
+            corrupt, not a pimbot_rl checkpoint or of an unknown format.
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} is not a regular file")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with open(path, "rb") as f:
+            head = f.read(4)
+        if not head:
+            raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
+        if head != b"PK\x03\x04":
+            raise CheckpointError(
+                f"checkpoint {path} is not a torch checkpoint archive (corrupt, truncated or a "
+                "foreign file); refusing to unpickle it"
+            )
+        try:
+            with zipfile.ZipFile(path) as zf:
+                bad = zf.testzip()
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, NotImplementedError) as err:
+            raise CheckpointError(
+                f"checkpoint {path} is a damaged archive (truncated or corrupt): {_first_line(err)}"
+            ) from None
+        if bad is not None:
+            raise CheckpointError(f"checkpoint {path} is corrupt: member {bad!r} fails its CRC check")
+    except OSError as err:
+        raise CheckpointError(f"checkpoint {path} could not be read: {err.strerror or err}") from None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for corrupt/foreign files
-        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
-            f"checkpoint {path} could not be loaded safely (corrupt, truncated or not a "
-            f"pimbot_rl checkpoint): {reason}"
+            f"checkpoint {path} could not be loaded safely: {_torch_load_reason(err)}"
         ) from None
     if not isinstance(state, dict) or state.get("producer") != "pimbot_rl":
-        raise CheckpointError(f"checkpoint {path} is not a pimbot_rl checkpoint")
+        what = (
+            f"a dict with keys {sorted(map(str, state))[:8]}"
+            if isinstance(state, dict)
+            else type(state).__name__
+        )
+        raise CheckpointError(
+            f"checkpoint {path} is not a pimbot_rl checkpoint (it holds {what}, without producer='pimbot_rl')"
+        )
     if state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(
             f"checkpoint {path} has format {state.get('format')!r}; this version reads {CHECKPOINT_FORMAT}"
         )
     return state
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _first_line(err: BaseException) -> str:
+    text = _ANSI.sub("", str(err)).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def _torch_load_reason(err: BaseException) -> str:
+    """A short, truthful reason for a failed ``torch.load`` (never torch's advice to unpickle)."""
+    text = _ANSI.sub("", str(err))
+    if "Weights only load failed" in text:
+        m = re.search(r"WeightsUnpickler error: ([^\n]*)", text)
+        detail = m.group(1).split(" Please ")[0].strip() if m else ""
+        detail = f" ({detail})" if detail else ""
+        return (
+            "it is corrupt or holds objects (pickled code or classes) that the safe weights-only "
+            f"loader refuses{detail}"
+        )
+    return f"{type(err).__name__}: {_first_line(err)}"
 
 
 class EvalCSV:
@@ -117,10 +182,13 @@ class EvalCSV:
 
     def _truncate(self, episode: int) -> None:
         text = self.path.read_text(encoding="utf-8")
+        if not text.strip():  # nothing was ever appended: start from a fresh header
+            atomic_write_text(self.path, ",".join(self.columns) + "\n")
+            return
         lines = text.split("\n")
-        if not lines or lines[0].split(",") != self.columns:
+        if lines[0].split(",") != self.columns:
             raise CheckpointError(
-                f"{self.path} has columns {lines[0] if lines else ''!r}, expected {self.columns}; "
+                f"{self.path} has columns {lines[0]!r}, expected {self.columns}; "
                 "it belongs to a different configuration"
             )
         kept = [lines[0]]
@@ -132,12 +200,20 @@ class EvalCSV:
             fields = line.split(",")
             if len(fields) != len(self.columns):
                 continue  # torn row
-            if int(float(fields[ep_idx])) <= episode:
+            try:
+                row_episode = int(float(fields[ep_idx]))
+            except ValueError:
+                continue  # a damaged row: it is recomputed
+            if row_episode <= episode:
                 kept.append(line)
         atomic_write_text(self.path, "\n".join(kept) + "\n")
 
     def append(self, rows: Sequence[dict[str, Any]]) -> None:
-        """Append complete rows with a single write, then flush and fsync."""
+        """Append complete rows with a single write, then flush and fsync.
+
+        A short write is continued; if the write fails (disk full, ...) the file is cut back
+        to its previous length, so it never ends with (or later contains) a torn row.
+        """
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
         for row in rows:
@@ -145,8 +221,19 @@ class EvalCSV:
         data = buf.getvalue().encode("utf-8")
         fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
         try:
-            os.write(fd, data)
-            os.fsync(fd)
+            size = os.fstat(fd).st_size
+            try:
+                view = memoryview(data)
+                while view:
+                    written = os.write(fd, view)
+                    view = view[written:]
+                os.fsync(fd)
+            except BaseException:
+                try:
+                    os.ftruncate(fd, size)
+                except OSError:  # pragma: no cover - resume drops a torn last row anyway
+                    pass
+                raise
         finally:
             os.close(fd)
 
@@ -155,6 +242,76 @@ def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return repr(value)
     return str(value)
+
+
+class RunLock:
+    """An exclusive advisory lock on ``run_dir/.lock`` (``flock``), held while a run trains.
+
+    A second trainer on the same run directory gets a :class:`RunLockedError` instead of
+    writing into (or deleting the files of) a run that is still going. The kernel drops the
+    lock when the holder exits or is killed, so a crashed run never leaves a stale lock.
+    On filesystems without ``flock`` the lock is a no-op.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike) -> None:
+        self.path = Path(run_dir) / ".lock"
+        self._fd: int | None = None
+
+    def acquire(self) -> RunLock:
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                try:
+                    holder = os.read(fd, 64).decode("ascii", "replace").strip() or "?"
+                except OSError:  # pragma: no cover
+                    holder = "?"
+                os.close(fd)
+                raise RunLockedError(
+                    f"run_dir {self.path.parent} is in use by another training process (pid {holder}); "
+                    "wait for it to finish or stop it first"
+                ) from None
+            os.close(fd)  # pragma: no cover - no flock on this filesystem: run unlocked
+            return self
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode("ascii"))
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+class RunLockedError(RuntimeError):
+    """Another live process holds the run directory's lock."""
+
+
+def remove_stale_temp_files(directory: str | os.PathLike) -> list[Path]:
+    """Delete the ``.NAME.*.tmp`` files a killed :func:`atomic_write_bytes` left behind.
+
+    Only call it while holding the directory's :class:`RunLock` (a live writer's temp file
+    must not be removed). Returns the removed paths.
+    """
+    removed = []
+    for p in Path(directory).glob(".*.tmp"):
+        try:
+            p.unlink()
+            removed.append(p)
+        except OSError:  # pragma: no cover
+            pass
+    return removed
 
 
 def write_status(run_dir: str | os.PathLike, **fields: Any) -> None:

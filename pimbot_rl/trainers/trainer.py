@@ -32,12 +32,13 @@ import torch
 import yaml
 from tensordict import TensorDict
 
+from pimbot_rl import keys
 from pimbot_rl.envs.registry import make_core
 from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
 from pimbot_rl.objectives.lio import LIOLoss
 from pimbot_rl.objectives.pg import PGLoss
 from pimbot_rl.trainers import io as rio
-from pimbot_rl.trainers.config import TrainConfig
+from pimbot_rl.trainers.config import ConfigError, TrainConfig
 from pimbot_rl.trainers.metrics import episode_metrics
 from pimbot_rl.trainers.rng import SeedStreams
 from pimbot_rl.trainers.rollout import rollout
@@ -48,7 +49,27 @@ EVAL_SALT = 0x2545F491  # evaluation streams are disjoint from the training stre
 
 
 class NonFiniteError(RuntimeError):
-    """A loss, reward or incentive became NaN/inf; the message names the episode and seeds."""
+    """A loss, reward or incentive became NaN/inf; the message names the episode and seeds.
+
+    The run stops at once: ``status.json`` says ``"failed"`` with this message as the reason,
+    and the checkpoint on disk stays the last good one (a non-finite state is never saved).
+    """
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped on SIGINT/SIGTERM (or a ``KeyboardInterrupt``); ``signum`` says which.
+
+    It is a :class:`KeyboardInterrupt`, so ``except KeyboardInterrupt`` keeps working. When the
+    stop came between iterations (a signal, the normal case) a final checkpoint was written
+    and ``resume=true`` continues bit-identically; ``checkpoint_saved`` is ``False`` only when
+    a ``KeyboardInterrupt`` was raised in the middle of an iteration, whose half-updated state
+    is never saved (the previous checkpoint is kept).
+    """
+
+    def __init__(self, message: str, signum: int = signal.SIGINT, checkpoint_saved: bool = True) -> None:
+        super().__init__(message)
+        self.signum = int(signum)
+        self.checkpoint_saved = checkpoint_saved
 
 
 class RunDirExistsError(FileExistsError):
@@ -116,14 +137,17 @@ class Trainer:
         self.seeds = cfg.seed_list
         self.n_seeds = len(self.seeds)
         self.game = e.game
-        self.core = make_core(
-            e.kind,
-            n_agents=e.n_agents,
-            min_at_lever=e.min_at_lever,
-            max_steps=e.max_steps,
-            randomize=e.randomize,
-            options=e.options,
-        )
+        try:
+            self.core = make_core(
+                e.kind,
+                n_agents=e.n_agents,
+                min_at_lever=e.min_at_lever,
+                max_steps=e.max_steps,
+                randomize=e.randomize,
+                options=e.options,
+            )
+        except (TypeError, ValueError) as err:  # e.g. an unknown key in env.options
+            raise ConfigError(f"env ({e.kind}): {err}") from None
         self.n_agents = self.core.n_agents
         gens = [torch.Generator().manual_seed(int(s) & 0x7FFFFFFFFFFFFFFF) for s in self.seeds]
         shape = (self.n_seeds,)
@@ -140,16 +164,19 @@ class Trainer:
         self.incentive: IncentiveNet | None = None
         from pimbot_rl.transforms.registry import build_transforms
 
-        self.act_transforms, self.learn_transforms = build_transforms(
-            cfg.manipulation,
-            cfg.defence,
-            n_agents=self.n_agents,
-            adversary=cfg.adversary,
-            stay_action=self.core.stay_action,
-            r_max=a.r_max,
-            n_actions=self.core.n_actions,
-            seed=self.seeds[0],
-        )
+        try:
+            self.act_transforms, self.learn_transforms = build_transforms(
+                cfg.manipulation,
+                cfg.defence,
+                n_agents=self.n_agents,
+                adversary=cfg.adversary,
+                stay_action=self.core.stay_action,
+                r_max=a.r_max,
+                n_actions=self.core.n_actions,
+                seed=self.seeds[0],
+            )
+        except (TypeError, ValueError) as err:
+            raise ConfigError(str(err)) from None
         if self.is_lio:
             self.incentive = IncentiveNet(
                 self.core.obs_dim,
@@ -196,6 +223,11 @@ class Trainer:
         self.last_eval: dict[str, float] = {}
         self.run_dir = Path(cfg.run_dir)
         self._stop_signal: int | None = None
+        #: False from the start of an iteration until its evaluation row is written: a state
+        #: caught in between (a KeyboardInterrupt raised mid-iteration) must never be saved
+        self._consistent = True
+        self._last_checkpoint_episode: int | None = None
+        self._last_rollout: TensorDict | None = None
         self._final_metrics: dict[str, list[float]] = {}
         self._loggers: list[Any] = []
         extras = [n for n in ("energy", "distance") if n in _extra_names(self.core)]
@@ -227,6 +259,20 @@ class Trainer:
         }
 
     def load_state_dict(self, state: dict[str, Any], source: str = "checkpoint") -> None:
+        """Restore a :meth:`state_dict`; any mismatch or damage raises a ``CheckpointError``."""
+        try:
+            self._load_state_dict(state, source)
+        except rio.CheckpointError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError, RuntimeError, AttributeError) as err:
+            what = f"missing entry {err}" if isinstance(err, KeyError) else f"{type(err).__name__}: {err}"
+            raise rio.CheckpointError(
+                f"{source} does not hold a usable state for this run ({what})"
+            ) from None
+
+    def _load_state_dict(self, state: dict[str, Any], source: str) -> None:
+        if not isinstance(state, dict):
+            raise rio.CheckpointError(f"{source}: expected a state dict, got {type(state).__name__}")
         saved = TrainConfig.from_dict(state["config"])
         if _learning_signature(saved) != _learning_signature(self.cfg):
             raise rio.CheckpointError(
@@ -240,9 +286,12 @@ class Trainer:
             ):
                 saved_params = state[name]
                 if len(saved_params) != len(params) or any(
-                    s.shape != p.shape for s, p in zip(saved_params, params)
+                    not isinstance(s, torch.Tensor) or s.shape != p.shape
+                    for s, p in zip(saved_params, params)
                 ):
                     raise rio.CheckpointError(f"{source}: {name} parameters do not match this model")
+                if not all(bool(torch.isfinite(s).all()) for s in saved_params):
+                    raise rio.CheckpointError(f"{source}: {name} parameters are not finite (NaN/inf)")
                 for p, s in zip(params, saved_params):
                     p.copy_(s)
         if self.opt_incentive is not None:
@@ -252,15 +301,97 @@ class Trainer:
         self.streams.load_state_dict(state["streams"])
         self.eval_streams.load_state_dict(state["eval_streams"])
         self.generator.set_state(state["generator"])
-        for t, s in zip((*self.act_transforms, *self.learn_transforms), state["transforms"]):
+        transforms = (*self.act_transforms, *self.learn_transforms)
+        if len(state["transforms"]) != len(transforms):
+            raise rio.CheckpointError(f"{source}: transform states do not match this run")
+        for t, s in zip(transforms, state["transforms"]):
             t.load_state_dict(s)
         self.episode = int(state["episode"])
+        self._last_checkpoint_episode = self.episode
         self.last_eval = dict(state.get("last_eval", {}))
 
     def save_checkpoint(self) -> Path:
+        """Write ``run_dir/checkpoint.pt`` atomically; a non-finite state is never written.
+
+        Raises:
+            NonFiniteError: if a parameter or optimiser state is NaN/inf (the file on disk
+                then stays the last good checkpoint).
+        """
+        bad = self._nonfinite_state()
+        if bad:
+            raise NonFiniteError(
+                f"non-finite {', '.join(bad)} at episode {self.episode} "
+                f"{self._seed_report(self._nonfinite_seeds())}; not saving it: {self._kept()}"
+            )
         path = self.run_dir / "checkpoint.pt"
         rio.save_checkpoint(path, self.state_dict())
+        self._last_checkpoint_episode = self.episode
         return path
+
+    # ------------------------------------------------------ finiteness checks
+    def _tensors_by_seed(self) -> list[torch.Tensor]:
+        """Parameters and Adam moments, each with the seed dim first."""
+        out = [p.detach() for p in self.policy.parameter_list()]
+        if self.incentive is not None:
+            out += [p.detach() for p in self.incentive.parameter_list()]
+        for opt in (self.opt_incentive, self.opt_cost):
+            if opt is not None:
+                for st in opt.state.values():
+                    out += [v for k, v in st.items() if k != "step" and isinstance(v, torch.Tensor)]
+        return [t for t in out if t.dim() >= 1 and t.shape[0] == self.n_seeds]
+
+    def _nonfinite_state(self) -> list[str]:
+        bad = []
+        if not all(bool(torch.isfinite(p).all()) for p in self.policy.parameter_list()):
+            bad.append("policy parameters")
+        if self.incentive is not None and not all(
+            bool(torch.isfinite(p).all()) for p in self.incentive.parameter_list()
+        ):
+            bad.append("incentive parameters")
+        for name, opt in (("incentive optimiser", self.opt_incentive), ("cost optimiser", self.opt_cost)):
+            if opt is not None and not all(
+                bool(torch.isfinite(v).all())
+                for st in opt.state.values()
+                for v in st.values()
+                if isinstance(v, torch.Tensor)
+            ):
+                bad.append(f"{name} state")
+        return bad
+
+    def _nonfinite_seeds(self) -> list[int]:
+        """The seeds whose parameters, optimiser state or last rollout hold a NaN/inf."""
+        bad = torch.zeros(self.n_seeds, dtype=torch.bool)
+        for t in self._tensors_by_seed():
+            bad |= ~torch.isfinite(t).reshape(self.n_seeds, -1).all(-1).cpu()
+        for key in (("next", *keys.REWARD), keys.INCENTIVE):
+            v = None if self._last_rollout is None else self._last_rollout.get(key, None)
+            if v is not None and v.is_floating_point():
+                bad |= ~torch.isfinite(v).reshape(self.n_seeds, -1).all(-1).cpu()
+        return [s for s, b in zip(self.seeds, bad.tolist()) if b]
+
+    def _rollout_report(self) -> str:
+        """Which recorded quantities of the last training rollout are non-finite, and where."""
+        if self._last_rollout is None:
+            return ""
+        parts = []
+        for name, key in (("rewards", ("next", *keys.REWARD)), ("incentives", keys.INCENTIVE)):
+            v = self._last_rollout.get(key, None)
+            if v is not None and v.is_floating_point():
+                per_seed = ~torch.isfinite(v).reshape(self.n_seeds, -1).all(-1).cpu()
+                seeds = [s for s, b in zip(self.seeds, per_seed.tolist()) if b]
+                if seeds:
+                    parts.append(f"{name} of seeds {seeds}")
+        return f"; non-finite in the rollout: {', '.join(parts)}" if parts else ""
+
+    def _seed_report(self, bad_seeds: list[int]) -> str:
+        if bad_seeds:
+            return f"for seeds {bad_seeds} (of {self.seeds})"
+        return f"for some of seeds {self.seeds}"
+
+    def _kept(self) -> str:
+        if self._last_checkpoint_episode is None:
+            return "no checkpoint was written yet"
+        return f"the last good checkpoint (episode {self._last_checkpoint_episode}) is kept"
 
     # ---------------------------------------------------------- iterations
     def _rollout(
@@ -295,6 +426,7 @@ class Trainer:
         for t in self._transforms:
             t.set_episode(self.episode)
         tau = self._rollout(batch, self.streams, eps, training=True)
+        self._last_rollout = tau  # kept for the diagnosis of a non-finite loss
         for t in self.learn_transforms:
             t.update(tau)  # online statistics of the defences (what was actually sent)
         if not self.is_lio:
@@ -329,10 +461,17 @@ class Trainer:
         td = self._rollout((self.n_seeds, self.cfg.n_eval), self.eval_streams, 0.0)
         metrics = episode_metrics(td, self.game)
         metrics["epsilon"] = torch.full((self.n_seeds,), self.epsilon())
-        for name in ("collective_return",):
-            if not torch.isfinite(metrics[name]).all():
-                bad = [self.seeds[i] for i in (~torch.isfinite(metrics[name])).nonzero().flatten().tolist()]
-                raise NonFiniteError(f"non-finite {name} at episode {self.episode} for seeds {bad}")
+        bad_cols = [k for k, v in metrics.items() if not bool(torch.isfinite(v).all())]
+        if bad_cols:
+            bad = torch.zeros(self.n_seeds, dtype=torch.bool)
+            for k in bad_cols:
+                bad |= ~torch.isfinite(metrics[k]).reshape(self.n_seeds).cpu()
+            seeds = [s for s, b in zip(self.seeds, bad.tolist()) if b]
+            raise NonFiniteError(
+                f"non-finite evaluation metrics ({', '.join(bad_cols[:6])}"
+                f"{', ...' if len(bad_cols) > 6 else ''}) at episode {self.episode} "
+                f"{self._seed_report(seeds)}; {self._kept()}"
+            )
         return metrics
 
     def _rows(self, metrics: dict[str, torch.Tensor]) -> list[dict[str, Any]]:
@@ -347,6 +486,9 @@ class Trainer:
     # ---------------------------------------------------------------- loop
     def _setup_run_dir(self) -> rio.EvalCSV:
         ckpt = self.run_dir / "checkpoint.pt"
+        # we hold the run's lock: temp files are leftovers of a killed writer
+        if self.run_dir.is_dir():
+            rio.remove_stale_temp_files(self.run_dir)
         existing = [p for p in ("eval.csv", "checkpoint.pt", "status.json") if (self.run_dir / p).exists()]
         if existing and not self.cfg.resume:
             if not self.cfg.overwrite:
@@ -363,6 +505,7 @@ class Trainer:
             resume_episode = self.episode
             log.info("resumed %s at episode %d", self.run_dir, self.episode)
         elif self.cfg.resume:
+            self._check_fresh_start_allowed()
             log.info("resume requested but %s has no checkpoint: starting fresh", self.run_dir)
         rio.atomic_write_text(
             self.run_dir / "config.yaml", yaml.safe_dump(self.cfg.to_dict(), sort_keys=False)
@@ -372,12 +515,36 @@ class Trainer:
         )
         return rio.EvalCSV(self.run_dir / "eval.csv", self.columns, resume_episode=resume_episode)
 
+    def _check_fresh_start_allowed(self) -> None:
+        """``resume=true`` without a checkpoint restarts from scratch, which rewrites eval.csv:
+        allowed only if the rows there came from this very configuration (they are then
+        recomputed identically), never over the results of another one."""
+        saved_cfg = self.run_dir / "config.yaml"
+        csv_path = self.run_dir / "eval.csv"
+        if not saved_cfg.exists() or not csv_path.exists():
+            return
+        try:
+            saved = TrainConfig.from_dict(yaml.safe_load(saved_cfg.read_text(encoding="utf-8")) or {})
+            same = _learning_signature(saved) == _learning_signature(self.cfg)
+        except (yaml.YAMLError, ValueError, TypeError, OSError):
+            same = False
+        if not same:
+            raise RunDirExistsError(
+                f"run_dir {self.run_dir} has no checkpoint to resume, and its eval.csv was written by "
+                "a different configuration; pass overwrite=true to replace it, or another run_dir"
+            )
+
     def _install_signal_handlers(self):
+        """SIGINT and SIGTERM ask the loop to stop after the current iteration (a consistent
+        state, checkpointed); a second SIGINT raises ``KeyboardInterrupt`` at once."""
+
         def handler(signum, frame):
+            if self._stop_signal is not None and signum == signal.SIGINT:
+                raise KeyboardInterrupt
             self._stop_signal = signum
 
         previous = {}
-        for sig in (signal.SIGTERM,):
+        for sig in (signal.SIGINT, signal.SIGTERM):
             try:
                 previous[sig] = signal.signal(sig, handler)
             except ValueError:  # not the main thread
@@ -385,59 +552,70 @@ class Trainer:
         return previous
 
     def train(self) -> dict[str, Any]:
-        """Run (or resume) training to ``cfg.episodes``; returns a summary dict."""
+        """Run (or resume) training to ``cfg.episodes``; returns a summary dict.
+
+        Crash safety: the run directory is locked for the duration (:class:`~pimbot_rl.
+        trainers.io.RunLock`); checkpoints and ``status.json`` are replaced atomically and
+        ``eval.csv`` rows appended whole, so a process killed at any moment (even by SIGKILL)
+        loses at most the work since its last checkpoint and ``resume=true`` continues
+        bit-identically. SIGINT/SIGTERM stop after the current iteration with a final
+        checkpoint (``status.json``: ``"interrupted"``) and raise :class:`TrainingInterrupted`.
+        A NaN/inf stops the run with :class:`NonFiniteError` (``"failed"``), keeping the last
+        good checkpoint.
+        """
+        self._stop_signal = None
+        try:
+            lock = rio.RunLock(self.run_dir).acquire()
+        except rio.RunLockedError as err:
+            raise RunDirExistsError(str(err)) from None
+        try:
+            return self._train_locked()
+        finally:
+            lock.release()
+
+    def _write_status(self, status: str, **fields: Any) -> None:
+        rio.write_status(
+            self.run_dir,
+            status=status,
+            episode=self.episode,
+            episodes=self.cfg.episodes,
+            seeds=self.seeds,
+            **fields,
+        )
+
+    def _train_locked(self) -> dict[str, Any]:
         cfg = self.cfg
         csv_file = self._setup_run_dir()
         self._loggers = _make_loggers(cfg, self.run_dir)
         for cb in self.callbacks:
             cb.on_setup(self)
-        rio.write_status(
-            self.run_dir,
-            status="running",
-            episode=self.episode,
-            episodes=cfg.episodes,
-            seeds=self.seeds,
-            pid=os.getpid(),
-        )
+        # handlers first: whoever sees "running" can count on SIGINT/SIGTERM being handled
         previous = self._install_signal_handlers()
-        bar = _progress(cfg, self.episode)
+        bar = None
         t0, ep0 = time.perf_counter(), self.episode
-        status = "complete"
+        self._consistent = True
+        saved = True
         try:
-            while self.episode < cfg.episodes:
-                losses = self.iteration()
-                before = self.episode
-                self.episode += cfg.episodes_per_iter
-                _check_finite(losses, self.episode, self.seeds)
-                for cb in self.callbacks:
-                    cb.on_iteration_end(self, losses)
-                if self.episode // cfg.eval_every > before // cfg.eval_every or self.episode >= cfg.episodes:
-                    self._evaluate_and_log(csv_file)
-                if bar is not None:
-                    bar.update(self.episode - before)
-                    rate = (self.episode - ep0) * self.n_seeds / max(time.perf_counter() - t0, 1e-9)
-                    bar.set_postfix(
-                        seed_eps=f"{rate:.0f}/s",
-                        success=self.last_eval.get("success_rate", float("nan")),
-                        R=self.last_eval.get("collective_return", float("nan")),
-                        refresh=False,
-                    )
-                if self.episode // cfg.checkpoint_every > before // cfg.checkpoint_every:
-                    self.save_checkpoint()
-                if self._stop_signal is not None:
-                    status = "interrupted"
-                    break
-        except KeyboardInterrupt:
-            status = "interrupted"
-        except NonFiniteError as err:
-            rio.write_status(
-                self.run_dir,
-                status="failed",
-                reason=str(err),
-                episode=self.episode,
-                episodes=cfg.episodes,
-                seeds=self.seeds,
-            )
+            try:
+                self._write_status("running", pid=os.getpid())
+                bar = _progress(cfg, self.episode)
+                self._loop(csv_file, bar, t0, ep0)
+            except KeyboardInterrupt:
+                if self._stop_signal is None:
+                    self._stop_signal = signal.SIGINT
+            interrupted = self._stop_signal is not None and self.episode < cfg.episodes
+            if self._consistent:
+                self.save_checkpoint()
+            else:
+                saved = False
+                log.warning(
+                    "interrupted in the middle of an iteration: its state is not saved; %s", self._kept()
+                )
+        except Exception as err:
+            reason = str(err) if isinstance(err, NonFiniteError) else f"{type(err).__name__}: {err}"
+            self._write_status("failed", reason=reason, last_checkpoint_episode=self._last_checkpoint_episode)
+            for lg in self._loggers:
+                _close_logger(lg)
             raise
         finally:
             if bar is not None:
@@ -445,22 +623,30 @@ class Trainer:
             for sig, prev in previous.items():
                 signal.signal(sig, prev)
         elapsed = time.perf_counter() - t0
-        self.save_checkpoint()
         for cb in self.callbacks:
             cb.on_train_end(self)
         for lg in self._loggers:
             _close_logger(lg)
-        rio.write_status(
-            self.run_dir,
-            status=status,
-            episode=self.episode,
-            episodes=cfg.episodes,
-            seeds=self.seeds,
+        status = "interrupted" if interrupted or not saved else "complete"
+        self._write_status(
+            status,
             wall_time_s=round(elapsed, 3),
             seed_episodes_per_s=round((self.episode - ep0) * self.n_seeds / max(elapsed, 1e-9), 1),
+            last_checkpoint_episode=self._last_checkpoint_episode,
+            **({"signal": signal.Signals(self._stop_signal).name} if status == "interrupted" else {}),
         )
         if status == "interrupted":
-            raise KeyboardInterrupt(f"training interrupted at episode {self.episode}; checkpoint saved")
+            name = signal.Signals(self._stop_signal).name
+            where = (
+                "checkpoint saved; resume=true continues it"
+                if saved
+                else f"mid-iteration state not saved; {self._kept()}"
+            )
+            raise TrainingInterrupted(
+                f"training interrupted by {name} at episode {self.episode}; {where}",
+                signum=self._stop_signal,
+                checkpoint_saved=saved,
+            )
         return {
             "run_dir": str(self.run_dir),
             "episode": self.episode,
@@ -468,7 +654,50 @@ class Trainer:
             "wall_time_s": elapsed,
         }
 
+    def _loop(self, csv_file: rio.EvalCSV, bar, t0: float, ep0: int) -> None:
+        cfg = self.cfg
+        while self.episode < cfg.episodes:
+            self._consistent = False
+            losses = self.iteration()
+            before = self.episode
+            self.episode += cfg.episodes_per_iter
+            self._check_losses(losses)
+            for cb in self.callbacks:
+                cb.on_iteration_end(self, losses)
+            if self.episode // cfg.eval_every > before // cfg.eval_every or self.episode >= cfg.episodes:
+                self._evaluate_and_log(csv_file)
+            self._consistent = True
+            if bar is not None:
+                bar.update(self.episode - before)
+                rate = (self.episode - ep0) * self.n_seeds / max(time.perf_counter() - t0, 1e-9)
+                bar.set_postfix(
+                    seed_eps=f"{rate:.0f}/s",
+                    success=self.last_eval.get("success_rate", float("nan")),
+                    R=self.last_eval.get("collective_return", float("nan")),
+                    refresh=False,
+                )
+            if self.episode // cfg.checkpoint_every > before // cfg.checkpoint_every:
+                self.save_checkpoint()
+            if self._stop_signal is not None:
+                break
+
+    def _check_losses(self, losses: dict[str, torch.Tensor]) -> None:
+        bad = _nonfinite_losses(losses)
+        if bad:
+            iteration = self.episode // self.cfg.episodes_per_iter
+            raise NonFiniteError(
+                f"non-finite {', '.join(bad)} at episode {self.episode} (iteration {iteration}) "
+                f"{self._seed_report(self._nonfinite_seeds())}{self._rollout_report()}; "
+                f"training stopped, {self._kept()}"
+            )
+
     def _evaluate_and_log(self, csv_file: rio.EvalCSV) -> None:
+        bad = self._nonfinite_state()
+        if bad:  # NaN policies still sample (as action 0): never report such an evaluation
+            raise NonFiniteError(
+                f"non-finite {', '.join(bad)} at episode {self.episode} "
+                f"{self._seed_report(self._nonfinite_seeds())}; training stopped, {self._kept()}"
+            )
         metrics = self.evaluate()
         rows = self._rows(metrics)
         csv_file.append(rows)
@@ -487,10 +716,17 @@ class Trainer:
             cb.on_evaluation_end(self, metrics, rows)
 
 
-def _check_finite(losses: dict[str, torch.Tensor], episode: int, seeds: Sequence[int]) -> None:
+def _nonfinite_losses(losses: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the losses that are NaN/inf (one fused check in the common all-finite case)."""
     stacked = torch.stack([v.reshape(()) for v in losses.values()])
-    if not bool(torch.isfinite(stacked).all()):
-        bad = [k for k, v in losses.items() if not bool(torch.isfinite(v).all())]
+    if bool(torch.isfinite(stacked).all()):
+        return []
+    return [k for k, v in losses.items() if not bool(torch.isfinite(v).all())]
+
+
+def _check_finite(losses: dict[str, torch.Tensor], episode: int, seeds: Sequence[int]) -> None:
+    bad = _nonfinite_losses(losses)
+    if bad:
         raise NonFiniteError(
             f"non-finite {', '.join(bad)} at episode {episode} (seeds {list(seeds)}); the last good "
             "checkpoint is kept"

@@ -223,9 +223,13 @@ class ActionContrastTrust(AgentTransform):
         valid = _valid(batch, action.shape[:-1]).to(inc.device).to(inc.dtype)
         w = torch.nn.functional.one_hot(action, self.n_actions).to(inc.dtype) * valid[..., None, None]
         red = tuple(range(p, action.dim() - 1))
-        n_ja = w.sum(red)  # [*P, N(j), A]
-        s1 = torch.einsum("...ij,...ja->...ija", inc, w).sum(red)  # [*P, N(i), N(j), A]
-        s2 = torch.einsum("...ij,...ja->...ija", inc * inc, w).sum(red)
+
+        def total(x: torch.Tensor) -> torch.Tensor:  # (``sum(())`` would reduce *every* dim)
+            return x.sum(red) if red else x
+
+        n_ja = total(w)  # [*P, N(j), A]
+        s1 = total(torch.einsum("...ij,...ja->...ija", inc, w))  # [*P, N(i), N(j), A]
+        s2 = total(torch.einsum("...ij,...ja->...ija", inc * inc, w))
         n_ija = n_ja.unsqueeze(-3).expand_as(s1)
         seen = n_ija > 0
         batch_mean = s1 / n_ja.unsqueeze(-3).clamp(min=1)
@@ -237,9 +241,7 @@ class ActionContrastTrust(AgentTransform):
         upd = seen.to(inc.dtype) * rate
         self.mean = self.mean + upd * (batch_mean - self.mean)
         self.var = self.var + upd * (batch_var - self.var)
-        self.count = self.count + valid.sum(red).unsqueeze(-1).unsqueeze(-1).expand_as(self.count).to(
-            inc.dtype
-        )
+        self.count = self.count + total(valid).unsqueeze(-1).unsqueeze(-1).expand_as(self.count).to(inc.dtype)
         self.action_count = self.action_count + n_ija
 
     def _action_moments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -18,6 +18,7 @@ incentives actually sent and received), never the manipulated learning signal.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -101,9 +102,9 @@ class FakeIncentive(AgentTransform):
         out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
         super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        if not _finite_number(value):
+            raise ValueError(f"value must be finite (a real number), got {value!r}")
         value = float(value)
-        if not torch.isfinite(torch.tensor(value)):
-            raise ValueError(f"value must be finite, got {value}")
         self.register_buffer("value", torch.tensor(value))
 
     def transform_tensor(self, key, value, data):
@@ -248,12 +249,16 @@ class ScaledIncentive(AgentTransform):
         out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
         super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        if isinstance(serving_actions, (str, bytes)) or not all(
+            isinstance(a, int) and not isinstance(a, bool) and a >= 0 for a in serving_actions
+        ):
+            raise ValueError(f"serving_actions must list non-negative int actions, got {serving_actions!r}")
         serving = [int(a) for a in serving_actions]
         if not serving:
             raise ValueError("serving_actions must list at least one action")
         for name, v in (("up", up), ("down", down)):
-            if not float(v) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {v}")
+            if not _finite_number(v) or not float(v) >= 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         self.serving_actions = serving
         self.up, self.down = float(up), float(down)
 
@@ -310,6 +315,9 @@ class RandomIncentive(AgentTransform):
         out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
         super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
+        for name, v in (("low", low), ("high", high)):
+            if not _finite_number(v):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
         if not float(high) >= float(low):
             raise ValueError(f"high must be >= low, got low={low}, high={high}")
         self.low, self.high = float(low), float(high)
@@ -419,3 +427,13 @@ class ToggleBypass(BypassPolicy):
             "action": self.action,
             "start_bypassed": self.start_bypassed,
         }
+
+
+def _finite_number(value) -> bool:
+    """A real number (not a bool, not a string), neither NaN nor ±inf."""
+    if isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(float(value)) and not isinstance(value, (str, bytes))
+    except (TypeError, ValueError):
+        return False

@@ -101,5 +101,15 @@ def build_transforms(
             check_agent(t.agent, n_agents, f"{kind}.agent")
         for r in getattr(t, "receivers", None) or ():
             check_agent(r, n_agents, f"{kind}.receivers")
+        # actions a manipulation writes or reads must exist in this game
+        for name, actions in (
+            ("action", [getattr(t, "action", None)]),
+            ("serving_actions", getattr(t, "serving_actions", None) or []),
+        ):
+            for a in actions:
+                if a is not None and not 0 <= a < n_actions:
+                    raise ValueError(
+                        f"{kind}.{name}: must be an action in [0, {n_actions}) of this game, got {a}"
+                    )
         (act if t.stage == "act" else learn).append(t)
     return act, learn
