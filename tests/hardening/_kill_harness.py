@@ -13,7 +13,7 @@ Per scenario:
 1. an uninterrupted reference run;
 2. per chain, on its own run_dir: start (``resume=true`` every time, which starts fresh when
    there is no checkpoint yet), wait until training has started (``status.json`` of the child's
-   pid), sleep a seeded random delay (and, with ``during_checkpoint_write``, until a checkpoint
+   pid), sleep a seeded random fraction of the reference's training time (and, with ``during_checkpoint_write``, until a checkpoint
    temp file exists), send the signal, record what was on disk; repeat ``kills`` times, then
    let the last resume finish;
 3. compare ``eval.csv`` (text) and every tensor of the final checkpoint with the reference.
@@ -108,7 +108,8 @@ def _wait_for_temp_file(run_dir: Path, timeout: float) -> bool:
     return False
 
 
-def run_chain(chain_spec: dict, overrides: list[str], chain: Path) -> dict:
+def run_chain(chain_spec: dict, overrides: list[str], chain: Path, train_s: float) -> dict:
+    """``delay`` is a fraction of the reference's training time ``train_s`` (machine-independent)."""
     overrides = [*overrides, *chain_spec.get("extra", [])]
     sig = getattr(signal, chain_spec.get("signal", "SIGKILL"))
     rng = random.Random(chain_spec["seed"])
@@ -116,7 +117,7 @@ def run_chain(chain_spec: dict, overrides: list[str], chain: Path) -> dict:
     for _ in range(chain_spec["kills"]):
         pid = _spawn(_train_args(overrides, chain, "resume=true"))
         started = _wait_started(pid, chain)
-        delay = rng.uniform(*chain_spec["delay"])
+        delay = rng.uniform(*chain_spec["delay"]) * train_s
         aimed = False
         if started:
             time.sleep(delay)
@@ -169,16 +170,23 @@ def run_scenario(spec: dict, root: Path) -> list[dict]:
     overrides = list(spec["overrides"])
     ref = root / f"{spec['name']}_ref"
     pid = _spawn(_train_args(overrides, ref))
+    _wait_started(pid, ref)
+    t0 = time.monotonic()
     _, st = os.waitpid(pid, 0)
+    train_s = time.monotonic() - t0
     assert _rc(st) == 0, f"reference run failed: {_rc(st)}"
     a = load_checkpoint(ref / "checkpoint.pt")
     ref_csv = (ref / "eval.csv").read_text()
     out = []
     for chain_spec in spec["chains"]:
         chain = root / f"{spec['name']}_{chain_spec['name']}"
-        res = run_chain(chain_spec, overrides, chain)
+        res = run_chain(chain_spec, overrides, chain, train_s)
+        res["reference_train_s"] = round(train_s, 3)
         b = load_checkpoint(chain / "checkpoint.pt")
         res.update(
+            # the configuration every process of the chain composed (a preset edited while the
+            # test runs would change it: reported as such, not as a resume bug)
+            same_config=_learning_config(ref) == _learning_config(chain),
             csv_identical=ref_csv == (chain / "eval.csv").read_text(),
             csv_rows=len(ref_csv.splitlines()) - 1,
             params_identical=len(a["policy"]) == len(b["policy"])
@@ -193,6 +201,15 @@ def run_scenario(spec: dict, root: Path) -> list[dict]:
         )
         out.append(res)
     return out
+
+
+def _learning_config(run_dir: Path) -> dict:
+    import yaml
+
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    for k in ("checkpoint_every", "run_dir", "resume", "overwrite", "progress", "logger"):
+        cfg.pop(k, None)
+    return cfg
 
 
 def _same(x, y) -> bool:

@@ -288,7 +288,7 @@ def test_killed_at_random_moments_resumes_bit_identically(tmp_path):
                 "name": "sigkill_in_write",
                 "extra": ["checkpoint_every=1"],
                 "kills": 3,
-                "delay": [0.0, 0.3],
+                "delay": [0.0, 0.2],
                 "seed": 12,
                 "during_checkpoint_write": True,
             },
@@ -296,7 +296,7 @@ def test_killed_at_random_moments_resumes_bit_identically(tmp_path):
                 "name": "sigterm",
                 "extra": ["checkpoint_every=25"],
                 "kills": 2,
-                "delay": [0.02, 0.3],
+                "delay": [0.02, 0.25],
                 "seed": 13,
                 "signal": "SIGTERM",
             },
@@ -304,7 +304,7 @@ def test_killed_at_random_moments_resumes_bit_identically(tmp_path):
                 "name": "sigint",
                 "extra": ["checkpoint_every=25"],
                 "kills": 2,
-                "delay": [0.02, 0.3],
+                "delay": [0.02, 0.25],
                 "seed": 14,
                 "signal": "SIGINT",
             },
@@ -315,6 +315,7 @@ def test_killed_at_random_moments_resumes_bit_identically(tmp_path):
     codes = {"sigkill": -signal.SIGKILL, "sigkill_in_write": -signal.SIGKILL, "sigterm": 143, "sigint": 130}
     for r in results:
         assert r["final_rc"] == 0, r
+        assert r["same_config"], "a config preset changed while the test ran; rerun it"
         assert r["csv_identical"] and r["params_identical"], r
         assert r["optimiser_identical"] and r["streams_identical"], r
         assert not r["leftover_temps"], r
@@ -354,6 +355,18 @@ def _wait_running(proc: subprocess.Popen, run_dir: Path, timeout: float = 120.0)
     raise TimeoutError
 
 
+def _wait_rows(run_dir: Path, rows: int, timeout: float = 120.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        try:
+            if (run_dir / "eval.csv").read_text().count("\n") - 1 >= rows:
+                return
+        except FileNotFoundError:
+            pass
+        time.sleep(0.002)
+    raise TimeoutError
+
+
 @pytest.mark.slow
 def test_real_cli_subprocess_sigkill_then_resume(tmp_path):
     """``python -m pimbot_rl.cli train`` killed with SIGKILL mid-run, then ``resume=true`` to
@@ -366,7 +379,7 @@ def test_real_cli_subprocess_sigkill_then_resume(tmp_path):
 
     proc = _cli_proc(overrides)
     _wait_running(proc, d)
-    time.sleep(0.4)
+    _wait_rows(d, 2 * 9)  # (2 seeds) killed after evaluation 9 of 24, between checkpoints
     proc.kill()
     proc.communicate(timeout=60)
     assert proc.returncode in (-signal.SIGKILL, 0)

@@ -171,8 +171,15 @@ def test_invalid_command_lines_are_one_clean_line(tmp_path_factory, capsys, case
     bad_keys = {b.split("=")[0].lstrip("+~") for b in bad}
     mix = [m for m in mix if m.split("=")[0] not in bad_keys]  # a later valid value would win
     position = data.draw(st.integers(0, len(mix)))
-    argv = ["train", *mix[:position], *bad, *mix[position:], *safe, f"run_dir={run_dir}"]
-    code, out, err = _run_in_process(argv, capsys)
+    argv = ["train", *mix[:position], *bad, *mix[position:], *safe]
+    if target != "run_dir":
+        argv.append(f"run_dir={run_dir}")
+    cwd = os.getcwd()
+    os.chdir(run_dir.parent)  # (with run_dir='' Hydra writes its .hydra/ into the cwd)
+    try:
+        code, out, err = _run_in_process(argv, capsys)
+    finally:
+        os.chdir(cwd)
     _assert_clean_error(code, err, argv)
     assert code == 2, (argv, code, err)
     assert not (run_dir / "eval.csv").exists() and not (run_dir / "checkpoint.pt").exists(), argv
