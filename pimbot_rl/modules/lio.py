@@ -93,6 +93,54 @@ class PolicyNet(nn.Module):
         logits = agent_mlp(obs, weights, biases, n_param_dims)
         return mixture_probs(logits, self.epsilon if epsilon is None else epsilon)
 
+    @torch.no_grad()
+    def log_prob_grad_features(
+        self, params: Sequence[torch.Tensor], obs: torch.Tensor, action: torch.Tensor
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per-sample gradient factors of ``log π_ε(action | obs)`` with respect to ``params``.
+
+        For every layer ``l`` the gradient of one sample's log-probability with respect to
+        ``W_l`` is the outer product ``a_l ⊗ δ_l`` (input activation, back-propagated error)
+        and with respect to ``b_l`` it is ``δ_l``. Returns ``[(A_l, Δ_l)]`` in the layout of
+        every (parameter slice, agent) block: ``A_l`` ``[P·N, R, in_l (+1 for the bias)]`` and
+        ``Δ_l`` ``[P·N, R, out_l]`` with ``R`` the samples (episode × time) of a block. The
+        inner product of two samples' gradients is then ``Σ_l (a·a')(δ·δ')``, see
+        :func:`gradient_kernel`.
+        """
+        weights, biases = self.mlp.split(params)
+        p = self.mlp.n_param_dims
+        param_shape = weights[0].shape[:p]
+        if tuple(obs.shape[:p]) != tuple(param_shape):
+            obs = obs.expand(*param_shape, *obs.shape[p:])
+            action = action.expand(*param_shape, *action.shape[p:])
+        rows = math.prod(obs.shape[p:-2])
+        h = obs.movedim(-2, p).reshape(-1, rows, obs.shape[-1])
+        acts, zs = [], []
+        last = len(weights) - 1
+        for l, (w, b) in enumerate(zip(weights, biases)):
+            w = w.reshape(-1, w.shape[-2], w.shape[-1])
+            acts.append(h)
+            z = torch.bmm(h, w) if b is None else torch.baddbmm(b.reshape(-1, 1, b.shape[-1]), h, w)
+            zs.append(z)
+            h = torch.relu(z) if l != last else z
+        eps = float(self.epsilon)
+        soft = torch.softmax(h, dim=-1)
+        a = action.movedim(-1, p).reshape(-1, rows, 1)
+        s_a = torch.gather(soft, -1, a)
+        p_a = (1.0 - eps) * s_a + eps / self.n_actions
+        # d log p_a / d logits = (1-ε)·s_a·(onehot(a) - s) / p_a
+        delta = (torch.zeros_like(soft).scatter_(-1, a, 1.0) - soft) * ((1.0 - eps) * s_a / p_a)
+        feats: list[tuple[torch.Tensor, torch.Tensor]] = []
+        for l in range(last, -1, -1):
+            act = acts[l]
+            if biases[l] is not None:
+                act = torch.cat([act, torch.ones_like(act[..., :1])], dim=-1)
+            feats.append((act, delta))
+            if l > 0:
+                w = weights[l].reshape(-1, weights[l].shape[-2], weights[l].shape[-1])
+                delta = torch.bmm(delta, w.transpose(-1, -2)) * (zs[l - 1] > 0).to(delta.dtype)
+        return feats[::-1]
+
     def prepared(self, params: Sequence[torch.Tensor] | None = None, epsilon: float = 0.0):
         """A fast no-grad ``obs -> probs`` callable for repeated evaluation (rollouts).
 
@@ -125,6 +173,21 @@ def _prepared(module, params) -> PreparedMLP:
             cached = (own, PreparedMLP(*module.mlp.split([p.detach() for p in own]), module.mlp.n_param_dims))
         module.__dict__["_prepared_cache"] = cached
     return cached[1]
+
+
+def gradient_kernel(
+    feats_a: Sequence[tuple[torch.Tensor, torch.Tensor]], feats_b: Sequence[tuple[torch.Tensor, torch.Tensor]]
+) -> torch.Tensor:
+    """``K[block, r, r'] = ∇θ log π(r) · ∇θ' log π'(r')`` from :meth:`PolicyNet.log_prob_grad_features`.
+
+    Both feature sets must come from networks of the same architecture (e.g. θ on τ and θ̂ on
+    τ̂); the result is ``[P·N, R_a, R_b]`` without ever forming a parameter-sized tensor.
+    """
+    k = None
+    for (act_a, del_a), (act_b, del_b) in zip(feats_a, feats_b):
+        term = torch.bmm(act_a, act_b.transpose(-1, -2)) * torch.bmm(del_a, del_b.transpose(-1, -2))
+        k = term if k is None else k + term
+    return k
 
 
 def others_actions_onehot(action: torch.Tensor, n_actions: int, dtype=torch.float32) -> torch.Tensor:

@@ -34,7 +34,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from pimbot_rl import keys
-from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
+from pimbot_rl.modules.lio import IncentiveNet, PolicyNet, gradient_kernel
 from pimbot_rl.objectives import functional as F
 
 
@@ -59,6 +59,9 @@ class Lookahead(NamedTuple):
     """``[*P, N]`` each agent's actual inner objective J (graph to θ)."""
     n_copies: int
     """Number of giver-specific copies G (1 when N = 2)."""
+    inner: tuple | None = None
+    """First-order mode: what the outer gradient needs from τ (observations, actions, valid
+    steps, per-copy learning rewards with graph to η, objective scale)."""
 
 
 def _expand_front(t: torch.Tensor, n: int) -> torch.Tensor:
@@ -93,6 +96,15 @@ class LIOLoss(LossModule):
         separate_givers: evaluate θ̂ in one copy per giver so that a giver's gradient only comes
             from its own objective (default: whenever N > 2; with N = 2 a recipient's update
             depends on a single giver and one copy is exact).
+        lookahead_mode: ``"create_graph"`` (default) differentiates the inner step with
+            ``create_graph=True`` and back-propagates ``loss_incentive`` through θ̂ — the
+            textbook second-order path. ``"first_order"`` computes the *same* η-gradient
+            without a double-backward graph: since θ̂ = θ + β∇θJ and J is linear in the
+            rewards, ``∇η loss_i = β ∇η Σ_t (∇θ log π(a_t)·c_i) G_t(η)`` with
+            ``c_i = ∇θ̂ loss_i`` (one backward at θ̂) and the directional derivative taken by
+            per-agent gradient kernels ``K(t, t̂) = ∇θ log π(a_t)·∇θ̂ log π̂(â_t̂)`` built from
+            per-sample activations and errors, never a parameter-sized tensor. Both are
+            checked against finite differences of the bilevel objective.
 
     Loss entries (all summed over seeds and agents, averaged over the episodes of a seed):
         ``loss_incentive`` (step η with it), ``loss_cost`` (step η with a separate optimiser),
@@ -169,8 +181,14 @@ class LIOLoss(LossModule):
         learn_transforms: Sequence[Transform] = (),
         lookahead_models_adversary: bool = False,
         separate_givers: bool | None = None,
+        lookahead_mode: str = "create_graph",
     ) -> None:
         super().__init__()
+        if lookahead_mode not in ("create_graph", "first_order"):
+            raise ValueError(
+                f"lookahead_mode must be 'create_graph' or 'first_order', got {lookahead_mode!r}"
+            )
+        self.lookahead_mode = lookahead_mode
         F.check_coefficients(
             lookahead_lr=lookahead_lr, gamma=gamma, entropy_coeff=entropy_coeff, cost_coeff=cost_coeff
         )
@@ -308,6 +326,10 @@ class LIOLoss(LossModule):
             g = 1
             matrices = inc.unsqueeze(0)
         learning_reward, scale = self._learn_view(matrices, reward.unsqueeze(0), model=True)
+        if self.lookahead_mode == "first_order":
+            return self._first_order_lookahead(
+                obs, action, reward, valid, inc, matrices, learning_reward, scale, g
+            )
         theta_in = [_expand_front(t, g) for t in theta]
         j_model = self._inner_objective(
             theta_in,
@@ -322,18 +344,92 @@ class LIOLoss(LossModule):
         model_params = F.sgd_step(theta_in, grads, beta)
 
         if self._has_hidden_transforms():
-            lr_actual, scale_actual = self._learn_view(
-                inc.detach().unsqueeze(0), reward.unsqueeze(0), model=False
-            )
-            j_actual = self._inner_objective(
-                theta, obs, action, lr_actual[0], valid, None if scale_actual is None else scale_actual[0], p
-            )
-            grads_actual = torch.autograd.grad(j_actual.sum(), theta, retain_graph=True)
-            next_params = [(t + beta * gr).detach() for t, gr in zip(theta, grads_actual)]
+            j_actual, next_params = self._actual_step(obs, action, reward, valid, inc)
         else:
             j_actual = j_model[0]
             next_params = [t[0].detach() for t in model_params]
         return Lookahead(model_params, next_params, inc, j_actual, g)
+
+    def _actual_step(self, obs, action, reward, valid, inc):
+        """θ̂ every agent actually reaches when hidden (adversarial) learn-time transforms apply."""
+        theta, p, beta = self.policy_net.parameter_list(), self.n_param_dims, self.lookahead_lr
+        lr_actual, scale_actual = self._learn_view(
+            inc.detach().unsqueeze(0), reward.unsqueeze(0), model=False
+        )
+        j_actual = self._inner_objective(
+            theta, obs, action, lr_actual[0], valid, None if scale_actual is None else scale_actual[0], p
+        )
+        grads_actual = torch.autograd.grad(j_actual.sum(), theta, retain_graph=True)
+        return j_actual, [(t + beta * gr).detach() for t, gr in zip(theta, grads_actual)]
+
+    def _first_order_lookahead(self, obs, action, reward, valid, inc, matrices, learning_reward, scale, g):
+        theta = self.policy_net.parameter_list()
+        p, beta = self.n_param_dims, self.lookahead_lr
+        # θ̂ of the givers' model: values only (copy 0: every copy has the same values)
+        lr0 = learning_reward[0].detach()
+        sc0 = None if scale is None else scale[0]
+        j_model = self._inner_objective(theta, obs, action, lr0, valid, sc0, p)
+        grads = torch.autograd.grad(j_model.sum(), theta, retain_graph=True)
+        model_params = [(t + beta * gr).detach() for t, gr in zip(theta, grads)]
+        if self._has_hidden_transforms():
+            j_actual, next_params = self._actual_step(obs, action, reward, valid, inc)
+        else:
+            j_actual, next_params = j_model, model_params
+        inner = (obs, action, valid, learning_reward, scale)
+        return Lookahead(model_params, next_params, inc, j_actual, g, inner)
+
+    def _first_order_incentive_loss(self, post: TensorDictBase, la: Lookahead) -> torch.Tensor:
+        obs_h, action_h, reward_h, valid_h = self._read(post)
+        obs, action, valid, learning_reward, scale = la.inner
+        g, n, p, beta = la.n_copies, self.n_agents, self.n_param_dims, self.lookahead_lr
+        with torch.no_grad():
+            value = self._outer_value(
+                [t.unsqueeze(0) for t in la.model_params], obs_h, action_h, reward_h, valid_h, 1
+            )
+            # c_i = ∇θ̂ loss_i = -Σ_t̂ Ĝ^i ∇θ̂ log π̂ / n_ep, so D_t = ∇θ log π(a_t)·c_i = -Σ_t̂ K(t, t̂) Ĝ^i_t̂ / n_ep
+            # with K the per-agent kernel between the gradients at θ on τ and at θ̂ on τ̂
+            theta = [t.detach() for t in self.policy_net.parameter_list()]
+            kernel = gradient_kernel(
+                self.policy_net.log_prob_grad_features(theta, obs, action),
+                self.policy_net.log_prob_grad_features(la.model_params, obs_h, action_h),
+            )  # [P·N(j), R, R̂]
+            ret_h = F.discounted_returns(reward_h, self.gamma, valid_h) * valid_h.unsqueeze(
+                -1
+            )  # [*P, *E, T̂, N(i)]
+            n_ep = _n_episodes(valid_h, p)
+            weights = ret_h.flatten(p, -2)  # [*P, R̂, N(i)]
+            weights = weights.unsqueeze(p).expand(
+                *weights.shape[:p], n, *weights.shape[p:]
+            )  # [*P, N(j), R̂, N(i)]
+            d = -torch.bmm(kernel, weights.reshape(-1, *weights.shape[-2:])) / n_ep  # [P·N(j), R, N(i)]
+            d = d.view(*obs.shape[:p], n, -1, n)  # [*P, N(j), R, N(i)]
+            d = d * (~torch.eye(n, dtype=torch.bool, device=d.device)).to(d.dtype).unsqueeze(-2)  # c_i^i = 0
+            # [*P, N(j), R, N(i)] -> per copy: [G, *P, R, N(j)]
+            d = d.movedim(-1, 0) if g > 1 else d.sum(-1, keepdim=True).movedim(-1, 0)
+            d = d.movedim(p + 1, -1).reshape(g, *obs.shape[:-2], n)  # [G, *P, *E, T, N(j)]
+        returns = F.discounted_returns(learning_reward, self.gamma, valid.unsqueeze(0))  # graph to η
+        per_step = d * returns * valid.unsqueeze(0).unsqueeze(-1)
+        if scale is not None:
+            per_step = per_step * scale
+        surrogate = beta * F.reduce_episodes(per_step, p + 1, 1).sum()
+        # the value of Σ_i loss_i, the gradient of the bilevel objective
+        return value + (surrogate - surrogate.detach())
+
+    def _outer_value(self, theta_hat, obs, action, reward, valid, g) -> torch.Tensor:
+        """Σ_i loss_i with θ̂ given as ``g`` giver copies."""
+        n, p = self.n_agents, self.n_param_dims
+        probs = self.policy_net.functional(theta_hat, obs.unsqueeze(0), n_param_dims=p + 1)
+        logp, _ = F.log_prob_and_entropy(probs, action.unsqueeze(0).expand(g, *action.shape))
+        logp = logp * valid.unsqueeze(-1)
+        returns = F.discounted_returns(reward, self.gamma, valid)  # giver's extrinsic return
+        if g == 1:
+            lp = logp[0]
+            others = lp.sum(-1, keepdim=True) - lp  # Σ_{j≠i} log π_j, for every giver i
+        else:
+            offdiag = (~torch.eye(n, dtype=torch.bool, device=logp.device)).to(logp.dtype)
+            offdiag = offdiag.view(n, *([1] * (logp.dim() - 2)), n)
+            others = (logp * offdiag).sum(-1).movedim(0, -1)  # [*B, T, N(i)]
+        return F.reduce_episodes(-(others * returns), p, 1).sum()
 
     @contextmanager
     def acting_params(self, lookahead: Lookahead) -> Iterator[None]:
@@ -358,21 +454,10 @@ class LIOLoss(LossModule):
 
     def incentive_loss(self, post: TensorDictBase, lookahead: Lookahead) -> torch.Tensor:
         """Σ_i loss_i, loss_i = -Σ_{j≠i} Σ_t log π_θ̂j(â_t^j | ô_t^j) · Ĝ_t^{i,env}(τ̂)."""
+        if lookahead.inner is not None:
+            return self._first_order_incentive_loss(post, lookahead)
         obs, action, reward, valid = self._read(post)
-        g, n, p = lookahead.n_copies, self.n_agents, self.n_param_dims
-        probs = self.policy_net.functional(lookahead.model_params, obs.unsqueeze(0), n_param_dims=p + 1)
-        logp, _ = F.log_prob_and_entropy(probs, action.unsqueeze(0).expand(g, *action.shape))
-        logp = logp * valid.unsqueeze(-1)
-        returns = F.discounted_returns(reward, self.gamma, valid)  # giver's extrinsic return
-        if g == 1:
-            lp = logp[0]
-            others = lp.sum(-1, keepdim=True) - lp  # Σ_{j≠i} log π_j, for every giver i
-        else:
-            offdiag = (~torch.eye(n, dtype=torch.bool, device=logp.device)).to(logp.dtype)
-            offdiag = offdiag.view(n, *([1] * (logp.dim() - 2)), n)
-            others = (logp * offdiag).sum(-1).movedim(0, -1)  # [*B, T, N(i)]
-        per_giver = -(others * returns)
-        return F.reduce_episodes(per_giver, p, 1).sum()
+        return self._outer_value(lookahead.model_params, obs, action, reward, valid, lookahead.n_copies)
 
     def cost_loss(self, lookahead: Lookahead, tau: TensorDictBase) -> torch.Tensor:
         """Σ_i Σ_t γ^t Σ_{j≠i} |r_ηi^j(t)| on τ, times ``cost_coeff``."""
@@ -415,3 +500,11 @@ class LIOLoss(LossModule):
 
 def _as_tuple(key: NestedKey) -> tuple:
     return key if isinstance(key, tuple) else (key,)
+
+
+def _n_episodes(valid: torch.Tensor, n_param_dims: int) -> int:
+    """Episodes per parameter slice of a ``[*P, *E, T]`` batch (the divisor of :func:`reduce_episodes`)."""
+    n = 1
+    for size in valid.shape[n_param_dims:-1]:
+        n *= size
+    return n

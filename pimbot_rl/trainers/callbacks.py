@@ -63,8 +63,8 @@ class EvalVideoCallback(Callback):
         if trainer.cfg.env.kind != "bullet_escape_room":
             log.info("eval_video: only robot rooms can be filmed; skipping for %s", trainer.cfg.env.kind)
             return
-        from pimbot_rl.envs.registry import make_env
         from pimbot_rl.envs.bullet_room import record_episode
+        from pimbot_rl.envs.registry import make_env
 
         e = trainer.cfg.env
         env = make_env(
@@ -84,11 +84,11 @@ class EvalVideoCallback(Callback):
         for lg in trainer._loggers:
             if type(lg).__name__ == "WandbLogger":
                 try:
-                    import imageio.v3 as iio
-                    import numpy as np
+                    import wandb
 
-                    frames = np.asarray(iio.imread(self.path, index=None))  # [T, H, W, 3]
-                    video = torch.from_numpy(frames[..., :3]).permute(0, 3, 1, 2).unsqueeze(0)
-                    lg.log_video("eval/episode", video, step=trainer.episode, fps=10, format="gif")
+                    # a GIF file goes to wandb as is (no video encoder needed, works offline)
+                    lg.experiment.log(
+                        {"eval/episode": wandb.Video(str(self.path), format="gif")}, step=trainer.episode
+                    )
                 except Exception as err:  # a failed upload must not fail the run
                     log.warning("could not log the evaluation video to wandb: %s", err)

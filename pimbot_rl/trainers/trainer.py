@@ -198,6 +198,7 @@ class Trainer:
                 learn_transforms=self.learn_transforms,
                 lookahead_models_adversary=a.lookahead_models_adversary,
                 separate_givers=a.separate_givers,
+                lookahead_mode=a.lookahead_mode,
             )
             self.loss.diagnostics = False
             eta = self.incentive.parameter_list()

@@ -65,9 +65,10 @@ def _giver_outer_loss(loss: LIOLoss, td: TensorDict, giver: int) -> torch.Tensor
     return -(others * ret[..., giver]).sum() / E
 
 
+@pytest.mark.parametrize("mode", ["create_graph", "first_order"])
 @pytest.mark.parametrize("n,m", [(2, 1), (3, 2), (4, 2), (2, None)], ids=["ER21", "ER32", "ER42", "IPD"])
-def test_incentive_gradient_matches_finite_differences_of_bilevel_objective(n, m):
-    _, inc, loss, td = _make(n, m, beta=0.5)
+def test_incentive_gradient_matches_finite_differences_of_bilevel_objective(n, m, mode):
+    _, inc, loss, td = _make(n, m, beta=0.5, lookahead_mode=mode)
     out = loss(td)
     eta = inc.parameter_list()
     grads = torch.autograd.grad(out["loss_incentive"], eta)
@@ -202,3 +203,41 @@ def test_bad_arguments_are_rejected():
         LIOLoss(pol, IncentiveNet(11, 3, 3), lookahead_lr=1.0)
     with pytest.raises(TypeError, match="PolicyNet"):
         LIOLoss(torch.nn.Linear(2, 2), inc, lookahead_lr=1.0)
+
+
+@pytest.mark.parametrize(
+    "transforms",
+    ["none", "reverse_known", "partial_known", "sanity_bound", "fake_incentive"],
+)
+@pytest.mark.parametrize("n,m", [(2, 1), (3, 2)])
+def test_first_order_and_create_graph_give_the_same_gradients(n, m, transforms):
+    """The kernel-based first-order path must reproduce the double-backward gradient exactly."""
+    from pimbot_rl.transforms import FakeIncentive, IncentiveSanityBound, PartialCommunication, ReversePolicy
+
+    act, learn, knows = [], [], False
+    if transforms == "reverse_known":
+        learn, knows = [ReversePolicy(0)], True
+    elif transforms == "partial_known":
+        learn, knows = [PartialCommunication(1)], True
+    elif transforms == "sanity_bound":
+        learn = [IncentiveSanityBound(0.0, 0.5)]
+    elif transforms == "fake_incentive":
+        act = [FakeIncentive(0, value=3.0)]
+    grads, values = {}, {}
+    for mode in ("create_graph", "first_order"):
+        _, inc, loss, td = _make(
+            n,
+            m,
+            beta=0.5,
+            cost=1.0,
+            lookahead_mode=mode,
+            act_transforms=act,
+            learn_transforms=learn,
+            lookahead_models_adversary=knows,
+        )
+        out = loss(td)
+        values[mode] = float(out["loss_incentive"].detach())
+        grads[mode] = torch.autograd.grad(out["loss_incentive"], inc.parameter_list())
+    assert values["create_graph"] == pytest.approx(values["first_order"], rel=1e-12)
+    for a, b in zip(grads["create_graph"], grads["first_order"]):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)

@@ -19,3 +19,6 @@ epsilon_div: ${env.reference.epsilon_div}
 lookahead_models_adversary: false
 # one lookahead copy per giver (null: when N > 2)
 separate_givers: null
+# the incentive gradient through θ̂: first_order (per-agent gradient kernels, no second-order graph,
+# faster) or create_graph (the double-backward reference); both give the same gradient
+lookahead_mode: first_order
