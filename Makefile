@@ -25,7 +25,7 @@ run: $(STAMP)
 	WANDB_MODE=offline $(BIN)/pimbot-rl reproduce --quick
 
 test: $(STAMP)
-	WANDB_MODE=offline $(BIN)/python -m pytest -q -n 2 --durations=15
+	WANDB_MODE=offline $(BIN)/python -m pytest -q -n 2 --durations=15 tests pimbot_rl --doctest-modules
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -36,6 +36,8 @@ from typing import Any
 import yaml
 from hydra.errors import CompactHydraException
 
+from pimbot_rl.utils import pid_alive
+
 log = logging.getLogger("pimbot_rl")
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -171,23 +173,13 @@ def _read_status(run_dir: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # pragma: no cover - another user's process
-        return True
-    return True
-
-
 def _alive_owner(status: dict[str, Any] | None) -> str | None:
     """Who is still training a run whose status says ``running`` (None if nobody)."""
     if not status or status.get("status") != "running":
         return None
     host, pid = status.get("host"), status.get("pid")
     if host == socket.gethostname():
-        if isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid):
+        if isinstance(pid, int) and pid != os.getpid() and pid_alive(pid):
             return f"process {pid} on this host"
         return None
     updated = status.get("updated_at")

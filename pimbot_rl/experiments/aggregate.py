@@ -15,7 +15,6 @@ Hydra's ``.hydra/`` and submitit's ``.submitit/`` folders themselves are never t
 from __future__ import annotations
 
 import json
-import os
 import socket
 import time
 from dataclasses import dataclass, field
@@ -24,6 +23,8 @@ from typing import Any
 
 import pandas as pd
 import yaml
+
+from pimbot_rl.utils import flatten, pid_alive
 
 #: a "running" run whose status was not refreshed for this long is reported as stale
 STALE_AFTER_S = 3600.0
@@ -43,30 +44,6 @@ class RunRecord:
     episodes: int | None = None
 
 
-def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """``{"env": {"name": "er_2_1"}} -> {"env.name": "er_2_1"}`` (lists become strings)."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flatten(v, key + "."))
-        elif isinstance(v, (list, tuple)):
-            out[key] = json.dumps(list(v))
-        else:
-            out[key] = v
-    return out
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # pragma: no cover - someone else's process
-        return True
-    return True
-
-
 def _classify(status: dict[str, Any] | None, has_eval: bool) -> tuple[str, str]:
     if status is None:
         return (
@@ -79,7 +56,7 @@ def _classify(status: dict[str, Any] | None, has_eval: bool) -> tuple[str, str]:
         return "complete", ""
     if s == "running":
         host, pid = status.get("host"), status.get("pid")
-        if host == socket.gethostname() and isinstance(pid, int) and not _pid_alive(pid):
+        if host == socket.gethostname() and isinstance(pid, int) and not pid_alive(pid):
             return "killed", f"process {pid} is gone but the run never finished"
         updated = status.get("updated_at")
         if isinstance(updated, (int, float)) and time.time() - updated > STALE_AFTER_S:

@@ -33,7 +33,21 @@ def mixture_probs(logits: torch.Tensor, epsilon: torch.Tensor | float) -> torch.
     return (1.0 - epsilon) * torch.softmax(logits, dim=-1) + epsilon / n_actions
 
 
-class PolicyNet(nn.Module):
+class _AgentNet(nn.Module):
+    """What the policy and the incentive network share: an :class:`AgentMLP` and its parameters."""
+
+    mlp: AgentMLP
+
+    @property
+    def param_shape(self) -> tuple[int, ...]:
+        return self.mlp.param_shape
+
+    def parameter_list(self) -> list[torch.Tensor]:
+        """The parameters in the fixed order ``functional`` expects (``[w0, b0, w1, ...]``)."""
+        return [p for pair in zip(self.mlp.weights(), self.mlp.biases()) for p in pair if p is not None]
+
+
+class PolicyNet(_AgentNet):
     """Per-agent policy producing exploration-mixed action probabilities.
 
     Args:
@@ -71,14 +85,6 @@ class PolicyNet(nn.Module):
         self.n_actions = int(n_actions)
         self.n_agents = int(n_agents)
         self.register_buffer("epsilon", torch.tensor(float(epsilon)))
-
-    @property
-    def param_shape(self) -> tuple[int, ...]:
-        return self.mlp.param_shape
-
-    def parameter_list(self) -> list[torch.Tensor]:
-        """The parameters in the fixed order :meth:`functional` expects."""
-        return [p for pair in zip(self.mlp.weights(), self.mlp.biases()) for p in pair if p is not None]
 
     def functional(
         self,
@@ -203,7 +209,7 @@ def others_actions_onehot(action: torch.Tensor, n_actions: int, dtype=torch.floa
     return onehot[..., idx]
 
 
-class IncentiveNet(nn.Module):
+class IncentiveNet(_AgentNet):
     """Per-agent LIO incentive function ``r_η``; row i of the output is what agent i gives.
 
     Args:
@@ -251,13 +257,6 @@ class IncentiveNet(nn.Module):
         self.n_agents = int(n_agents)
         self.r_max = float(r_max)
         self.register_buffer("_offdiag", (~torch.eye(n_agents, dtype=torch.bool)).float(), persistent=False)
-
-    @property
-    def param_shape(self) -> tuple[int, ...]:
-        return self.mlp.param_shape
-
-    def parameter_list(self) -> list[torch.Tensor]:
-        return [p for pair in zip(self.mlp.weights(), self.mlp.biases()) for p in pair if p is not None]
 
     def functional(
         self,

@@ -4,12 +4,11 @@ One LIO iteration (SPEC §3) with this module::
 
     tau = rollout(θ, η)                                   # 1. act
     la = loss.lookahead(tau)                              # 2. θ̂ = θ + β ∇θ J(θ, η), graph to η kept
-    with la.next_params_for_acting():                     #    (θ̂ without graph)
-        tau_hat = rollout(θ̂, η)                           # 3. act again
+    tau_hat = rollout(loss.acting_policy(la), η)          # 3. act again with θ̂
     out = loss(TensorDict(pre=tau, post=tau_hat), lookahead=la)
     out["loss_incentive"] -> Adam(lr_incentive) on η      # 4. each giver, through θ̂, on its
     out["loss_cost"]      -> Adam(lr_cost) on η           #    extrinsic return in τ̂; L1 cost on τ
-    θ <- θ̂                                                # 5.
+    loss.apply_update(la)                                 # 5. θ <- θ̂
 
 The module is deliberately explicit about the second-order path: ``lookahead`` differentiates
 each recipient's policy-gradient objective with ``create_graph=True``, so ``loss_incentive``
@@ -21,8 +20,8 @@ the "decentralized" LIO of the reference code), so ``∇η_i loss_incentive = �
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -121,8 +120,8 @@ class LIOLoss(LossModule):
         >>> loss = LIOLoss(pol, inc, lookahead_lr=1e-2)
         >>> tau = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
         >>> la = loss.lookahead(tau)
-        >>> with loss.acting_params(la):
-        ...     tau_hat = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
+        >>> pol_hat = loss.acting_policy(la)  # θ̂, without touching θ
+        >>> tau_hat = env.rollout(5, make_lio_policy(pol_hat, inc), break_when_any_done=False)
         >>> out = loss(TensorDict(pre=tau, post=tau_hat, batch_size=[4, 5]), lookahead=la)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_actor', 'loss_cost', 'loss_incentive']
@@ -431,20 +430,17 @@ class LIOLoss(LossModule):
             others = (logp * offdiag).sum(-1).movedim(0, -1)  # [*B, T, N(i)]
         return F.reduce_episodes(-(others * returns), p, 1).sum()
 
-    @contextmanager
-    def acting_params(self, lookahead: Lookahead) -> Iterator[None]:
-        """Temporarily load θ̂ (``lookahead.next_params``) into the policy network to act with it."""
-        params = self.policy_net.parameter_list()
-        saved = [p.detach().clone() for p in params]
+    def acting_policy(self, lookahead: Lookahead) -> PolicyNet:
+        """A copy of the policy network holding θ̂ (``lookahead.next_params``), to collect τ̂.
+
+        The original network keeps θ untouched: the lookahead's graph still refers to it until
+        the incentive loss has been differentiated (only then does :meth:`apply_update` move θ).
+        """
+        policy = copy.deepcopy(self.policy_net)
         with torch.no_grad():
-            for p, new in zip(params, lookahead.next_params):
+            for p, new in zip(policy.parameter_list(), lookahead.next_params):
                 p.copy_(new)
-        try:
-            yield
-        finally:
-            with torch.no_grad():
-                for p, old in zip(params, saved):
-                    p.copy_(old)
+        return policy
 
     def apply_update(self, lookahead: Lookahead) -> None:
         """Step 5 of LIO: θ ← θ̂ (in place, keeping the Parameter objects)."""

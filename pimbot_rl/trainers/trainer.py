@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import signal
 import time
@@ -42,6 +41,7 @@ from pimbot_rl.trainers.config import ConfigError, TrainConfig
 from pimbot_rl.trainers.metrics import episode_metrics
 from pimbot_rl.trainers.rng import SeedStreams
 from pimbot_rl.trainers.rollout import rollout
+from pimbot_rl.utils import flatten
 
 log = logging.getLogger("pimbot_rl")
 
@@ -117,8 +117,9 @@ class Trainer:
 
     Examples:
         >>> from pimbot_rl.trainers import Trainer, TrainConfig
+        >>> import tempfile
         >>> cfg = TrainConfig(n_seeds=2, episodes=20, eval_every=10, n_eval=2, progress=False,
-        ...                   run_dir="/tmp/pimbot_doc_run")
+        ...                   run_dir=tempfile.mkdtemp())
         >>> result = Trainer(cfg).train()
         >>> sorted(result)[:3], len(result["final"]["success_rate"])
         (['episode', 'final', 'run_dir'], 2)
@@ -805,7 +806,7 @@ def _make_loggers(cfg: TrainConfig, run_dir: Path) -> list[Any]:
             log.warning("could not start the %s logger (%s); continuing without it", kind, err)
     for lg in loggers:
         try:
-            lg.log_hparams(_flatten(cfg.to_dict()))
+            lg.log_hparams(flatten(cfg.to_dict()))
         except Exception:  # hparams are a nicety
             pass
     return loggers
@@ -819,18 +820,3 @@ def _close_logger(lg) -> None:
             finish()
         except Exception:  # pragma: no cover
             pass
-
-
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        elif isinstance(v, (list, tuple)):
-            out[key] = str(list(v))
-        elif v is None or (isinstance(v, float) and math.isnan(v)):
-            out[key] = "null"
-        else:
-            out[key] = v
-    return out

@@ -21,6 +21,7 @@ import pytest
 from pimbot_rl import sweeps
 from pimbot_rl.cli import compose_config, main
 from pimbot_rl.experiments.aggregate import collect, find_run_dirs
+from pimbot_rl.utils import pid_alive
 
 TINY = ["episodes=40", "n_seeds=1", "eval_every=20", "n_eval=2", "progress=false"]
 SWEEP = ["algorithm.lr_actor=0.001,0.01", "seed=0,1"]
@@ -224,7 +225,7 @@ def test_a_killed_submitit_local_job_is_reported_as_killed(tmp_path, capsys):
         assert job_pid != parent.pid  # the job's own process (started by submitit) trains
         os.kill(job_pid, signal.SIGKILL)
         deadline = time.monotonic() + 30
-        while sweeps._pid_alive(job_pid) and time.monotonic() < deadline:
+        while pid_alive(job_pid) and time.monotonic() < deadline:
             time.sleep(0.1)
         code, out = aggregate(capsys, sweep_dir)
     finally:
