@@ -272,7 +272,9 @@ def cmd_evaluate(argv: Sequence[str]) -> None:
         ),
     )
     p.add_argument("run_dir")
-    p.add_argument("overrides", nargs="*", help="e.g. env=bullet_er_2_1 n_eval=20")
+    p.add_argument(
+        "overrides", nargs="*", help="e.g. env=bullet_er_2_1 env.options.layout=triangle n_eval=20"
+    )
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--json", default=None, help="write the per-seed metrics to this file")
     args = p.parse_args(list(argv))
@@ -283,11 +285,13 @@ def cmd_evaluate(argv: Sequence[str]) -> None:
     except CheckpointError as err:
         raise SystemExit(f"pimbot-rl: error: {err}") from None
     cfg_dict = yaml.safe_load((run_dir / "config.yaml").read_text())
-    env_override = [o for o in args.overrides if o.startswith("env=")]
-    if env_override:
+    env_overrides = [o for o in args.overrides if o.startswith(("env=", "env.", "+env."))]
+    if env_overrides:
         from pimbot_rl.cli import compose_config
 
-        other = compose_config([env_override[0], "run_dir=/tmp/unused"]).to_dict()
+        if not any(o.startswith("env=") for o in env_overrides):
+            env_overrides.insert(0, f"env={cfg_dict['env']['name']}")
+        other = compose_config([*env_overrides, "run_dir=/tmp/unused"]).to_dict()
         reference_env = cfg_dict["env"]
         cfg_dict["env"] = other["env"]
         if (cfg_dict["env"]["n_agents"], cfg_dict["env"]["kind"] == "ipd") != (
@@ -299,11 +303,13 @@ def cmd_evaluate(argv: Sequence[str]) -> None:
                 f"trained one ({reference_env['name']})"
             )
     for o in args.overrides:
-        if o.startswith("env="):
+        if o in env_overrides:
             continue
         k, _, v = o.partition("=")
-        if k not in ("n_eval",):
-            raise SystemExit(f"pimbot-rl: error: evaluate accepts env=... and n_eval=..., got {k!r}")
+        if k != "n_eval" or not v.isdigit() or int(v) < 1:
+            raise SystemExit(
+                f"pimbot-rl: error: evaluate accepts env=..., env.<field>=... and n_eval=<positive int>, got {o!r}"
+            )
         cfg_dict[k] = int(v)
     cfg_dict.update(run_dir=str(run_dir / "evaluate"), overwrite=True, resume=False, progress=False)
     cfg = TrainConfig.from_dict(cfg_dict)
