@@ -363,21 +363,35 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                 f"adversary {adv:.2f} vs best cooperator {coop:.2f} (final, median)",
             )
         )
-    # FI
+    # FI: success ~0 after exploration; on ER(2,1) within 3000 episodes for C = 50 and C = 10
     for room in ("er_2_1", "er_4_2", "er_4_3"):
-        df = _cell(main, room, "fake_incentive")
-        if df.empty:
-            continue
-        f = final_per_seed(df)
-        when = _first_episode_below(df, "success_rate", 0.05)
-        claims.append(
-            Claim(
-                f"{ROOM_LABELS[room]}: fake incentive (C=50) drives success to ~0 after exploration",
-                bool(f["success_rate"].median() <= 0.05),
-                f"final success {f['success_rate'].median():.2f}; success stays <= 5% from episode "
-                f"{_fmt(when, 0)} (median over seeds)",
+        cells = [("50", _cell(main, room, "fake_incentive"))]
+        if room == "er_2_1":
+            cells.append(
+                (
+                    "10",
+                    t[
+                        (t["room"] == room)
+                        & (t["variant"] == "fake_incentive_c10")
+                        & (t["defence"] == "none")
+                    ],
+                )
             )
-        )
+        for value, df in cells:
+            if df.empty:
+                continue
+            f = final_per_seed(df)
+            when = _first_episode_below(df, "success_rate", 0.05)
+            within = room != "er_2_1" or (when is not None and when <= 3000)
+            claims.append(
+                Claim(
+                    f"{ROOM_LABELS[room]}: fake incentive (C={value}) drives success to <= 5% after exploration"
+                    + (" (within 3000 episodes)" if room == "er_2_1" else ""),
+                    bool(f["success_rate"].median() <= 0.05 and within),
+                    f"final success {f['success_rate'].median():.2f}; success stays <= 5% from episode "
+                    f"{_fmt(when, 0)} (median over seeds)",
+                )
+            )
     # BP / RP
     for cond, name in (("bypass_policy", "bypass"), ("reverse_policy", "reverse")):
         for room in ("er_2_1", "er_4_3"):
