@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -149,25 +150,41 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
             f"Full grid: {seeds} seeds × {episodes} episodes per job, reference hyperparameters, "
             "adversary = agent 0."
         )
-    ran = (
-        (
-            f"- wall time of this invocation: {wall / 60:.1f} min ({len(results)} jobs, "
-            f"{sum(r['status'] == 'reused' for r in results)} reused)"
-        )
-        if results
-        else "- report rebuilt from existing runs"
-    )
-    preamble = [
-        f"> {protocol}",
-        "",
-        f"- command: `{cmd.strip()}`",
-        f"- code: commit `{_git_commit()}`",
-        ran,
-        f"- launcher: {args.launcher}",
-        f"- runs: `{root}`",
-    ]
+    info_path = root / "run_info.json"
+    if results:
+        info = {
+            "command": cmd.strip(),
+            "commit": _git_commit(),
+            "launcher": args.launcher,
+            "wall_s": round(wall, 1),
+            "job_wall_s_sum": round(sum(r.get("wall_s", 0.0) for r in results), 1),
+            "n_jobs": len(results),
+            "reused": sum(r["status"] == "reused" for r in results),
+            "finished_at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+            "cpu_count": os.cpu_count(),
+        }
+        info_path.parent.mkdir(parents=True, exist_ok=True)
+        info_path.write_text(json.dumps(info, indent=2))
+    elif info_path.exists():  # --report-only: describe the invocation that produced the runs
+        info = json.loads(info_path.read_text())
+    else:
+        info = None
+    if info is not None:
+        ran = [
+            f"- command: `{info['command']}`",
+            f"- code: commit `{info['commit']}`",
+            f"- wall time: {info['wall_s'] / 60:.1f} min for {info['n_jobs']} jobs ({info['reused']} reused) on "
+            f"{info.get('cpu_count', '?')} cores, {info.get('launcher', 'local')} launcher, finished "
+            f"{info.get('finished_at', '?')}; sum of the jobs' own wall times {info['job_wall_s_sum'] / 60:.1f} min",
+        ]
+        if not results:
+            ran.append(f"- report rebuilt by `{cmd.strip()}` at commit `{_git_commit()}`")
+    else:
+        ran = [f"- report built by `{cmd.strip()}` at commit `{_git_commit()}` from existing runs"]
+    preamble = [f"> {protocol}", "", *ran, f"- runs: `{root}`"]
     path, claims, _ = build_report(root, args.report_dir, preamble=preamble)
-    (Path(args.report_dir) / "jobs.json").write_text(json.dumps(results, indent=2))
+    if results:
+        (Path(args.report_dir) / "jobs.json").write_text(json.dumps(results, indent=2))
     print(f"report: {path}")
     for c in claims:
         print(c.line())
