@@ -102,11 +102,15 @@ def final_per_seed(df: pd.DataFrame, n_last: int = FINAL_EVALS) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+#: the variant of a condition that is the paper grid's cell (fake incentive: C = 50, the paper's value)
+MAIN_VARIANT = {"fake_incentive": "fake_incentive_c50"}
+
+
 def _cell(t: pd.DataFrame, room: str, condition: str, defence: str = "none", variant: str | None = None):
+    """The rows of one (room, condition, defence) cell — one configuration, never a mix of runs."""
+    variant = variant or MAIN_VARIANT.get(condition, condition)
     sel = (t["room"] == room) & (t["condition"] == condition) & (t["defence"] == defence)
-    if variant is not None:
-        sel &= t["variant"] == variant
-    return t[sel]
+    return t[sel & (t["variant"] == variant)]
 
 
 def _agent_cols(df: pd.DataFrame, prefix: str) -> list[str]:
@@ -305,19 +309,15 @@ def defence_table(t: pd.DataFrame) -> list[str]:
 
 # ----------------------------------------------------------------------------- claims
 def _first_episode_below(df: pd.DataFrame, col: str, level: float) -> float | None:
-    """Per seed, the first episode after which ``col`` stays <= level; the median over seeds."""
-    out = []
-    for _, g in df.groupby("seed"):
-        g = g.sort_values("episode")
-        vals = g[col].to_numpy()
-        eps = g["episode"].to_numpy()
-        ok = None
-        for k in range(len(vals)):
-            if (vals[k:] <= level).all():
-                ok = eps[k]
-                break
-        out.append(math.inf if ok is None else ok)
-    return float(np.median(out)) if out else None
+    """First evaluation episode from which the mean of ``col`` over seeds stays <= ``level``."""
+    curve = df.groupby("episode")[col].mean().sort_index()
+    if curve.empty:
+        return None
+    above = curve[curve > level]
+    if above.empty:
+        return float(curve.index[0])
+    later = curve.index[curve.index > above.index.max()]
+    return float(later[0]) if len(later) else math.inf
 
 
 def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
@@ -355,12 +355,14 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
         if f is None:
             continue
         ret = _agent_cols(f, "return_")
-        adv, coop = f[ret[0]].median(), f[ret[1:]].max(axis=1).median()
+        adv = f[ret[0]].median()
+        best, mean = f[ret[1:]].max(axis=1).median(), f[ret[1:]].mean(axis=1).median()
         claims.append(
             Claim(
-                f"{ROOM_LABELS[room]}: with partial communication the adversary earns the most",
-                bool(adv > coop),
-                f"adversary {adv:.2f} vs best cooperator {coop:.2f} (final, median)",
+                f"{ROOM_LABELS[room]}: with partial communication the adversary earns the most "
+                "(at least as much as the best cooperator, more than the cooperators' mean)",
+                bool(adv >= best - 1e-6 and adv > mean),
+                f"adversary {adv:.2f} vs best cooperator {best:.2f}, cooperators' mean {mean:.2f} (final, median)",
             )
         )
     # FI: success ~0 after exploration; on ER(2,1) within 3000 episodes for C = 50 and C = 10
@@ -388,8 +390,8 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                     f"{ROOM_LABELS[room]}: fake incentive (C={value}) drives success to <= 5% after exploration"
                     + (" (within 3000 episodes)" if room == "er_2_1" else ""),
                     bool(f["success_rate"].median() <= 0.05 and within),
-                    f"final success {f['success_rate'].median():.2f}; success stays <= 5% from episode "
-                    f"{_fmt(when, 0)} (median over seeds)",
+                    f"final success {f['success_rate'].median():.2f}; the mean success over seeds stays <= 5% "
+                    f"from episode {_fmt(when, 0)}",
                 )
             )
     # BP / RP

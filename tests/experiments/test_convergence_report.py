@@ -83,6 +83,7 @@ def _fake_run(
     status="complete",
     defence="none",
     n_evals=10,
+    manipulation_args=None,
 ):
     run = root / name
     run.mkdir(parents=True)
@@ -90,7 +91,7 @@ def _fake_run(
     cfg = TrainConfig.from_dict(
         {
             "env": {"name": env, "n_agents": n_agents, "min_at_lever": m},
-            "manipulation": {"name": manipulation},
+            "manipulation": {"name": manipulation, **(manipulation_args or {})},
             "defence": {"name": defence},
             "seeds": list(seeds),
             "run_dir": str(run),
@@ -200,3 +201,26 @@ def test_reproduce_quick_on_a_tiny_grid_writes_the_report(tmp_path, capsys):
     main(argv)
     jobs = json.loads((report / "jobs.json").read_text())
     assert {j["status"] for j in jobs} == {"reused"}
+
+
+def test_runs_of_one_condition_with_different_arguments_are_never_mixed(tmp_path):
+    """Regression: the C=50 grid cell and the C=10 defence run were averaged into one table row."""
+    _fake_run(
+        tmp_path,
+        "fi50",
+        manipulation="fake_incentive",
+        manipulation_args={"value": 50.0},
+        curve=lambda s, k: 0.0,
+    )
+    _fake_run(
+        tmp_path,
+        "fi10",
+        manipulation="fake_incentive",
+        manipulation_args={"value": 10.0},
+        curve=lambda s, k: 9.0,
+    )
+    path, claims, _ = build_report(tmp_path, tmp_path / "report")
+    text = path.read_text()
+    assert "| ER(2,1) | Fake incentive | 0.00 | 0.00 |" in text  # the C=50 cell only
+    c10 = [c for c in claims if "C=10" in c.text]
+    assert c10 and c10[0].supported is False  # C=10 kept its own (successful) curve
