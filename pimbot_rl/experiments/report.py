@@ -169,7 +169,8 @@ def make_figures(t: pd.DataFrame, fig_dir: Path) -> list[Path]:
             ax.set_title(ROOM_LABELS.get(room, room))
             ax.set_xlabel("episode")
             ax.set_ylabel(ylabel_room)
-        axes[0][-1].legend(fontsize=7, loc="best")
+        for ax in axes[0]:  # every panel says which curve is which (rooms have different conditions)
+            ax.legend(fontsize=6, loc="best")
         fig.tight_layout()
         path = fig_dir / f"{stem}.png"
         fig.savefig(path, dpi=80)
