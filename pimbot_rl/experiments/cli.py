@@ -174,8 +174,9 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
             f"- command: `{info['command']}`",
             f"- code: commit `{info['commit']}`",
             f"- wall time: {info['wall_s'] / 60:.1f} min for {info['n_jobs']} jobs ({info['reused']} reused) on "
-            f"{info.get('cpu_count', '?')} cores, {info.get('launcher', 'local')} launcher, finished "
-            f"{info.get('finished_at', '?')}; sum of the jobs' own wall times {info['job_wall_s_sum'] / 60:.1f} min",
+            f"{info.get('cpu_count', '?')} cores, finished {info.get('finished_at', '?')}; sum of the jobs' own "
+            f"wall times {info['job_wall_s_sum'] / 60:.1f} min",
+            f"- launcher: {info.get('launcher', 'local')}",
         ]
         if not results:
             ran.append(f"- report rebuilt by `{cmd.strip()}` at commit `{_git_commit()}`")
