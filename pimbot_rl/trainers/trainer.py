@@ -775,6 +775,8 @@ def _progress(cfg: TrainConfig, start: int):
         unit="ep",
         dynamic_ncols=True,
         desc=f"{cfg.env.name}/{cfg.algorithm.name}/{cfg.manipulation.get('name', 'none')}",
+        disable=None,  # only on a terminal: a log file gets the summary lines, not thousands of \r updates
+        mininterval=0.5,
     )
 
 
