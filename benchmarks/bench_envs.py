@@ -186,9 +186,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch-sizes", type=int, nargs="+", default=list(DEFAULT_BATCH_SIZES))
     p.add_argument("--steps", type=int, default=20, help="steps per rollout (default 20)")
     p.add_argument("--repeats", type=int, default=5, help="measurements per point (median)")
-    p.add_argument(
-        "--warmup", type=float, default=1.0, help="untimed seconds before each measurement"
-    )
+    p.add_argument("--warmup", type=float, default=1.0, help="untimed seconds before each measurement")
     p.add_argument("--min-time", type=float, default=0.3, help="seconds per measurement, at least")
     p.add_argument(
         "--threads",

@@ -98,9 +98,7 @@ class SocialDilemmaParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         render_mode: str | None = None,
     ) -> None:
         if tuple(torch_env.batch_size) != ():
-            raise ValueError(
-                f"torch_env must have batch_size (), got {tuple(torch_env.batch_size)}"
-            )
+            raise ValueError(f"torch_env must have batch_size (), got {tuple(torch_env.batch_size)}")
         self.torch_env = torch_env
         self.with_incentives = _check_flag("with_incentives", with_incentives)
         self.render_mode = _check_render_mode(render_mode)
@@ -277,8 +275,7 @@ class SocialDilemmaParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         info = self._extra_infos(self._last)
         if "position" in info:
             where = ", ".join(
-                f"{agent}@{_POSITION_NAMES[p]}"
-                for agent, p in zip(self.possible_agents, info["position"])
+                f"{agent}@{_POSITION_NAMES[p]}" for agent, p in zip(self.possible_agents, info["position"])
             )
             door = "open" if info["door_open"][0] else "closed"
             return f"step {step}: {where}; door {door}"
@@ -328,9 +325,7 @@ def escape_room_parallel_env(
         >>> terminations["agent_1"], env.agents
         (True, [])
     """
-    torch_env = EscapeRoomEnv(
-        n_agents, min_at_lever, max_steps, _check_flag("randomize", randomize)
-    )
+    torch_env = EscapeRoomEnv(n_agents, min_at_lever, max_steps, _check_flag("randomize", randomize))
     n = torch_env.n_agents
     # [onehot3(pos_i), onehot3(pos_j) j != i] in [0, 1], then the N - 1 running totals.
     low = np.concatenate([np.zeros(3 * n), np.full(n - 1, -np.inf)]).astype(np.float32)

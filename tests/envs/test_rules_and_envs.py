@@ -25,9 +25,7 @@ def _step(env, action, incentive=None):
     agents = {"action": torch.as_tensor(action, dtype=torch.int64)}
     if incentive is not None:
         agents["incentive"] = torch.as_tensor(incentive, dtype=torch.float32)
-    td = TensorDict(
-        {keys.AGENTS: TensorDict(agents, batch_size=(*batch, env.n_agents))}, batch_size=batch
-    )
+    td = TensorDict({keys.AGENTS: TensorDict(agents, batch_size=(*batch, env.n_agents))}, batch_size=batch)
     return env.step(td).get("next")
 
 
@@ -95,17 +93,13 @@ def test_escape_room_step_rule(n, m, pos, act, reward, door, terminated):
 def test_escape_room_step_rule_broadcasts_over_batch():
     """The whole table at once, as a [K, 4] batch (rooms of the same N and M)."""
     rows = [r for r in ER_STEP_TABLE if r[0] == 4 and r[1] == 2]
-    out = rules.escape_room_step(
-        torch.tensor([r[2] for r in rows]), torch.tensor([r[3] for r in rows]), 2
-    )
+    out = rules.escape_room_step(torch.tensor([r[2] for r in rows]), torch.tensor([r[3] for r in rows]), 2)
     assert out.reward.tolist() == [[float(x) for x in r[4]] for r in rows]
     assert out.door_open.tolist() == [r[5] for r in rows]
     assert out.terminated.tolist() == [r[6] for r in rows]
 
 
-@pytest.mark.parametrize(
-    ("n", "m", "optimum"), [(2, 1, 9.0), (3, 2, 8.0), (4, 2, 18.0), (4, 3, 7.0)]
-)
+@pytest.mark.parametrize(("n", "m", "optimum"), [(2, 1, 9.0), (3, 2, 8.0), (4, 2, 18.0), (4, 3, 7.0)])
 def test_escape_room_optimum(n, m, optimum):
     assert rules.escape_room_optimum(n, m) == optimum
     env = EscapeRoomEnv(n, m)
@@ -155,9 +149,7 @@ def test_escape_room_observation_matches_spec_definition(batch, n):
     assert torch.equal(obs, _reference_observation(position, total_given))
     # a non-contiguous total_given and a float64 one take the same path
     tg_t = total_given.transpose(-1, -2)
-    assert torch.equal(
-        rules.escape_room_observation(position, tg_t), _reference_observation(position, tg_t)
-    )
+    assert torch.equal(rules.escape_room_observation(position, tg_t), _reference_observation(position, tg_t))
     assert rules.escape_room_observation(position, total_given.double()).dtype == torch.float64
 
 
@@ -318,10 +310,7 @@ def test_ipd_never_terminates_and_truncates_at_max_steps(max_steps):
         assert nxt.get(keys.DONE).flatten().tolist() == [t == max_steps] * 4
         assert nxt.get(keys.STEP_COUNT).flatten().tolist() == [t] * 4
         assert torch.equal(nxt.get(keys.REWARD).squeeze(-1), expected)
-        assert (
-            nxt.get(keys.IPD_STATE).flatten().tolist()
-            == (2 * actions[:, 0] + actions[:, 1]).tolist()
-        )
+        assert nxt.get(keys.IPD_STATE).flatten().tolist() == (2 * actions[:, 0] + actions[:, 1]).tolist()
         actions, expected = actions.roll(1, 0), expected.roll(1, 0)
 
 
@@ -480,9 +469,7 @@ def test_seeding_randomize_is_deterministic():
     env.set_seed(3)
     td = env.reset()
     assert torch.equal(td.get(keys.POSITION), a[0])
-    assert torch.equal(
-        td.get(keys.OBSERVATION), _reference_observation(a[0], torch.zeros(64, 4, 4))
-    )
+    assert torch.equal(td.get(keys.OBSERVATION), _reference_observation(a[0], torch.zeros(64, 4, 4)))
 
 
 def test_without_randomize_everyone_starts_at_the_start():
