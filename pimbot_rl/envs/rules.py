@@ -135,7 +135,10 @@ def _cached(name: str, n: int, device, build) -> torch.Tensor:
     key = (name, n, str(device))
     value = _INDEX_CACHE.get(key)
     if value is None:
-        value = build()
+        # cached tensors must be ordinary ones even when first built inside inference mode (the
+        # trainer's rollouts), or a later autograd op saving them for backward would fail
+        with torch.inference_mode(False):
+            value = build()
         _INDEX_CACHE[key] = value
     return value
 

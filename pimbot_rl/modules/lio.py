@@ -175,7 +175,7 @@ def _prepared(module, params) -> PreparedMLP:
     own = module.parameter_list()
     cached = module.__dict__.get("_prepared_cache")
     if cached is None or any(a is not b for a, b in zip(cached[0], own)):
-        with torch.no_grad():
+        with torch.inference_mode(False), torch.no_grad():
             cached = (own, PreparedMLP(*module.mlp.split([p.detach() for p in own]), module.mlp.n_param_dims))
         module.__dict__["_prepared_cache"] = cached
     return cached[1]
@@ -202,8 +202,11 @@ def others_actions_onehot(action: torch.Tensor, n_actions: int, dtype=torch.floa
     key = (n, n_actions, str(action.device))
     idx = _ONEHOT_INDEX.get(key)
     if idx is None:
-        others = rules.others_index(n, action.device)
-        idx = (others.unsqueeze(-1) * n_actions + torch.arange(n_actions, device=action.device)).flatten(-2)
+        with torch.inference_mode(False):  # an ordinary tensor, whatever mode first builds it
+            others = rules.others_index(n, action.device)
+            idx = (others.unsqueeze(-1) * n_actions + torch.arange(n_actions, device=action.device)).flatten(
+                -2
+            )
         _ONEHOT_INDEX[key] = idx
     onehot = torch.nn.functional.one_hot(action, n_actions).to(dtype).flatten(-2)
     return onehot[..., idx]

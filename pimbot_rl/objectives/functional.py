@@ -33,9 +33,10 @@ def discount_matrix(
     key = (n_steps, float(gamma), dtype, str(device))
     mat = _DISCOUNT_CACHE.get(key)
     if mat is None:
-        t = torch.arange(n_steps, device=device)
-        diff = (t.unsqueeze(0) - t.unsqueeze(1)).to(torch.float64)
-        mat = torch.where(diff >= 0, float(gamma) ** diff.clamp(min=0), 0.0).to(dtype)
+        with torch.inference_mode(False):  # cached: an ordinary tensor whatever mode builds it first
+            t = torch.arange(n_steps, device=device)
+            diff = (t.unsqueeze(0) - t.unsqueeze(1)).to(torch.float64)
+            mat = torch.where(diff >= 0, float(gamma) ** diff.clamp(min=0), 0.0).to(dtype)
         _DISCOUNT_CACHE[key] = mat
     return mat
 

@@ -96,40 +96,43 @@ def rollout(
     # incentives after it (both in their given order)
     move_transforms = [t for t in act_transforms if keys.ACTION in getattr(t, "out_keys", ())]
     gift_transforms = [t for t in act_transforms if t not in move_transforms]
-    for t in range(core.max_steps):
-        obs = core.observe(state)
-        probs = act_probs(obs)
-        action = sample_categorical(probs, u_all[:, t])
-        if move_transforms:
-            # the moves are manipulated first: incentives are a function of the executed joint action
-            executed = apply_act_transforms(move_transforms, {keys.OBSERVATION: obs, keys.ACTION: action})[
-                keys.ACTION
-            ]
-            if executed is not action:
-                intended.append(action)
-            action = executed
-        if give is not None:
-            inc = give(obs, action)
-        else:
-            if zeros_inc is None:
-                zeros_inc = torch.zeros((*batch_shape, n, n), device=device)
-            inc = zeros_inc
-        if gift_transforms:
-            data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: inc}
-            inc = apply_act_transforms(gift_transforms, data)[keys.INCENTIVE]
-        state, out = core.step(state, action, inc)
-        steps["obs"].append(obs)
-        steps["action"].append(action)
-        steps["inc"].append(inc)
-        steps["reward"].append(out.reward)
-        steps["valid"].append(alive)
-        steps["term"].append(out.terminated & alive)
-        for key, value in out.extras.items():
-            if record_extras is None or key in record_extras:
-                extras.setdefault(key, []).append(value)
-        alive = alive & ~out.terminated
-        if not bool(alive.any()):
-            break
+    # the stepping runs in inference mode (cheaper dispatch); the stacking below happens outside it,
+    # so the returned tensors are ordinary ones the losses can differentiate through
+    with torch.inference_mode():
+        for t in range(core.max_steps):
+            obs = core.observe(state)
+            probs = act_probs(obs)
+            action = sample_categorical(probs, u_all[:, t])
+            if move_transforms:
+                # the moves are manipulated first: incentives are a function of the executed joint action
+                executed = apply_act_transforms(
+                    move_transforms, {keys.OBSERVATION: obs, keys.ACTION: action}
+                )[keys.ACTION]
+                if executed is not action:
+                    intended.append(action)
+                action = executed
+            if give is not None:
+                inc = give(obs, action)
+            else:
+                if zeros_inc is None:
+                    zeros_inc = torch.zeros((*batch_shape, n, n), device=device)
+                inc = zeros_inc
+            if gift_transforms:
+                data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: inc}
+                inc = apply_act_transforms(gift_transforms, data)[keys.INCENTIVE]
+            state, out = core.step(state, action, inc)
+            steps["obs"].append(obs)
+            steps["action"].append(action)
+            steps["inc"].append(inc)
+            steps["reward"].append(out.reward)
+            steps["valid"].append(alive)
+            steps["term"].append(out.terminated & alive)
+            for key, value in out.extras.items():
+                if record_extras is None or key in record_extras:
+                    extras.setdefault(key, []).append(value)
+            alive = alive & ~out.terminated
+            if not bool(alive.any()):
+                break
 
     t_len = len(steps["obs"])
     stack = lambda xs: torch.stack(xs, dim=len(batch_shape))  # noqa: E731
