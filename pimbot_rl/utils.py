@@ -7,7 +7,27 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+from pathlib import Path
 from typing import Any
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+def git_commit(short: bool = False) -> tuple[str | None, bool | None]:
+    """``(commit, dirty)`` of the checkout this package runs from; ``(None, None)`` outside git."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(_REPO), *args], capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", *(["--short"] if short else []), "HEAD") or None
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+    return commit, dirty
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -5,35 +5,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from pimbot_rl.utils import git_commit
+
 QUICK = {"episodes": 1500, "n_seeds": 3}
 
 
 def _git_commit() -> str:
-    try:
-        repo = Path(__file__).resolve().parents[2]
-        out = subprocess.run(
-            ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-        return out + ("+uncommitted changes" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
+    commit, dirty = git_commit(short=True)
+    if commit is None:
         return "unknown"
+    return commit + ("+uncommitted changes" if dirty else "")
 
 
 def cmd_reproduce(argv: Sequence[str]) -> None:

@@ -33,6 +33,8 @@ from typing import Any
 
 import torch
 
+from pimbot_rl.utils import git_commit
+
 CHECKPOINT_FORMAT = 1
 
 
@@ -329,7 +331,6 @@ def write_status(run_dir: str | os.PathLike, **fields: Any) -> None:
 def run_metadata(seeds: list[int]) -> dict[str, Any]:
     """Provenance of a run: git commit of the code, package versions, seeds, host, command."""
     import platform
-    import subprocess
     import sys
     from importlib import metadata
 
@@ -348,30 +349,7 @@ def run_metadata(seeds: list[int]) -> dict[str, Any]:
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             versions[pkg] = None
-    commit, dirty = None, None
-    repo = Path(__file__).resolve().parents[2]
-    try:
-        commit = (
-            subprocess.run(
-                ["git", "-C", str(repo), "rev-parse", "HEAD"],
-                capture_output=True,
-                text=True,
-                timeout=5,
-                check=True,
-            ).stdout.strip()
-            or None
-        )
-        dirty = bool(
-            subprocess.run(
-                ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-                capture_output=True,
-                text=True,
-                timeout=5,
-                check=True,
-            ).stdout.strip()
-        )
-    except (OSError, subprocess.SubprocessError):
-        pass
+    commit, dirty = git_commit()
     return {
         "git_commit": commit,
         "git_dirty": dirty,
