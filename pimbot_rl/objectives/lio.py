@@ -16,6 +16,10 @@ back-propagates through θ̂ into the incentive parameters η. With ``N > 2`` ag
 loss must only move ``η_i`` through *its own* outer objective; the module then evaluates θ̂ in
 ``N`` giver-specific copies in which the incentives of the other givers are constants (exactly
 the "decentralized" LIO of the reference code), so ``∇η_i loss_incentive = ∇η_i loss_i``.
+
+``lookahead_mode="first_order"`` (what the trainer uses) reaches the same gradient without the
+second-order graph, through per-agent gradient kernels between τ at θ and τ̂ at θ̂; the tests
+check both modes against finite differences of the bilevel objective and against each other.
 """
 
 from __future__ import annotations
