@@ -67,14 +67,7 @@ class EvalVideoCallback(Callback):
         from pimbot_rl.envs.registry import make_env
 
         e = trainer.cfg.env
-        env = make_env(
-            e.kind,
-            n_agents=e.n_agents,
-            min_at_lever=e.min_at_lever,
-            max_steps=e.max_steps,
-            randomize=e.randomize,
-            options=e.options,
-        )
+        env = make_env(e.kind, **e.registry_kwargs())
         try:
             self.path = record_episode(
                 env, seed_policy(trainer, self.seed_index), trainer.run_dir / "eval_episode.gif"

@@ -49,6 +49,16 @@ class EnvConfig:
     def game(self) -> str:
         return "ipd" if self.kind == "ipd" else "escape_room"
 
+    def registry_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`~pimbot_rl.envs.registry.make_core` / ``make_env``."""
+        return {
+            "n_agents": self.n_agents,
+            "min_at_lever": self.min_at_lever,
+            "max_steps": self.max_steps,
+            "randomize": self.randomize,
+            "options": self.options,
+        }
+
 
 @dataclass
 class AlgorithmConfig:

@@ -139,14 +139,7 @@ class Trainer:
         self.n_seeds = len(self.seeds)
         self.game = e.game
         try:
-            self.core = make_core(
-                e.kind,
-                n_agents=e.n_agents,
-                min_at_lever=e.min_at_lever,
-                max_steps=e.max_steps,
-                randomize=e.randomize,
-                options=e.options,
-            )
+            self.core = make_core(e.kind, **e.registry_kwargs())
         except (TypeError, ValueError) as err:  # e.g. an unknown key in env.options
             raise ConfigError(f"env ({e.kind}): {err}") from None
         self.n_agents = self.core.n_agents
