@@ -1,6 +1,6 @@
 """The networks of a LIO agent: an exploration-mixed policy and an incentive function.
 
-Both follow the LIO reference implementation (Yang et al., NeurIPS 2020; SPEC §3):
+Both follow the LIO reference implementation (Yang et al., NeurIPS 2020; docs/SCIENCE.md §3):
 
 * policy: MLP ``obs -> 64 -> 32 -> |A|`` (ReLU; IPD ``16 -> 8``), softmax, mixed with uniform
   noise *inside* the distribution, ``π_ε = (1 - ε)·π + ε/|A|``, so log-probabilities are exact;
@@ -101,9 +101,16 @@ class PolicyNet(_AgentNet):
 
     @torch.no_grad()
     def log_prob_grad_features(
-        self, params: Sequence[torch.Tensor], obs: torch.Tensor, action: torch.Tensor
+        self,
+        params: Sequence[torch.Tensor],
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        epsilon: float | None = None,
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-sample gradient factors of ``log π_ε(action | obs)`` with respect to ``params``.
+
+        ``epsilon`` is the ε of the mixture (default: the module's current ε; ``0.0`` gives the
+        plain softmax, as the reference's outer incentive loss uses).
 
         For every layer ``l`` the gradient of one sample's log-probability with respect to
         ``W_l`` is the outer product ``a_l ⊗ δ_l`` (input activation, back-propagated error)
@@ -129,7 +136,7 @@ class PolicyNet(_AgentNet):
             z = torch.bmm(h, w) if b is None else torch.baddbmm(b.reshape(-1, 1, b.shape[-1]), h, w)
             zs.append(z)
             h = torch.relu(z) if l != last else z
-        eps = float(self.epsilon)
+        eps = float(self.epsilon if epsilon is None else epsilon)
         soft = torch.softmax(h, dim=-1)
         a = action.movedim(-1, p).reshape(-1, rows, 1)
         s_a = torch.gather(soft, -1, a)

@@ -5,5 +5,6 @@ from __future__ import annotations
 from pimbot_rl.objectives import functional
 from pimbot_rl.objectives.lio import LIOLoss, Lookahead
 from pimbot_rl.objectives.pg import PGLoss
+from pimbot_rl.objectives.updates import IncentiveUpdater
 
-__all__ = ["LIOLoss", "Lookahead", "PGLoss", "functional"]
+__all__ = ["IncentiveUpdater", "LIOLoss", "Lookahead", "PGLoss", "functional"]

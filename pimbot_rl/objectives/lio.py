@@ -1,6 +1,6 @@
 """LIO — Learning to Incentivize Other learning agents (Yang et al., NeurIPS 2020) as a LossModule.
 
-One LIO iteration (SPEC §3) with this module::
+One LIO iteration (docs/SCIENCE.md §3) with this module::
 
     tau = rollout(θ, η)                                   # 1. act
     la = loss.lookahead(tau)                              # 2. θ̂ = θ + β ∇θ J(θ, η), graph to η kept
@@ -67,6 +67,10 @@ class Lookahead(NamedTuple):
     steps, per-copy learning rewards with graph to η, objective scale)."""
 
 
+INCENTIVE_UPDATES = ("own", "coupled")
+COST_UNITS = ("incentive", "sigmoid")
+
+
 def _expand_front(t: torch.Tensor, n: int) -> torch.Tensor:
     return t.unsqueeze(0).expand(n, *t.shape)
 
@@ -108,6 +112,20 @@ class LIOLoss(LossModule):
             per-agent gradient kernels ``K(t, t̂) = ∇θ log π(a_t)·∇θ̂ log π̂(â_t̂)`` built from
             per-sample activations and errors, never a parameter-sized tensor. Both are
             checked against finite differences of the bilevel objective.
+        incentive_update: which parameters each giver's loss moves (docs/SCIENCE.md §3).
+            ``"own"`` (default, the paper's description): loss_i moves only η_i (with N > 2
+            through giver-specific copies, see ``separate_givers``). ``"coupled"`` (the
+            reference code): loss_i is built from every giver's real incentives, so it moves
+            every η_k and the recipients' θ; the N updates are sequential, each with its own
+            Adam (see :class:`~pimbot_rl.objectives.IncentiveUpdater`, which performs them with
+            :meth:`giver_losses`). ``"coupled"`` needs ``lookahead_mode="create_graph"`` (its
+            θ-gradient is second order).
+        outer_epsilon: ε of the policy mixture in the outer log-probability log π_θ̂ of
+            ``loss_incentive`` (``None``, default: the policy's current ε; ``0.0``: the plain
+            softmax, as the reference code).
+        cost_units: ``"incentive"`` (default) charges Σ_t γ^t Σ_j |r_ηi^j| on the incentives
+            sent; ``"sigmoid"`` charges the sigmoid output before the ×R_max (the reference
+            code's cost, ``1/R_max`` of the former).
 
     Loss entries (all summed over seeds and agents, averaged over the episodes of a seed):
         ``loss_incentive`` (step η with it), ``loss_cost`` (step η with a separate optimiser),
@@ -185,13 +203,41 @@ class LIOLoss(LossModule):
         lookahead_models_adversary: bool = False,
         separate_givers: bool | None = None,
         lookahead_mode: str = "create_graph",
+        incentive_update: str = "own",
+        outer_epsilon: float | None = None,
+        cost_units: str = "incentive",
     ) -> None:
         super().__init__()
         if lookahead_mode not in ("create_graph", "first_order"):
             raise ValueError(
                 f"lookahead_mode must be 'create_graph' or 'first_order', got {lookahead_mode!r}"
             )
+        if incentive_update not in INCENTIVE_UPDATES:
+            raise ValueError(f"incentive_update must be 'own' or 'coupled', got {incentive_update!r}")
+        if incentive_update == "coupled":
+            if lookahead_mode != "create_graph":
+                raise ValueError(
+                    "incentive_update='coupled' needs lookahead_mode='create_graph' (loss_i also moves "
+                    "the recipients' θ, a second-order gradient the first-order kernels do not give)"
+                )
+            if separate_givers:
+                raise ValueError(
+                    "incentive_update='coupled' builds every θ̂ from all givers' incentives; "
+                    "separate_givers=True contradicts it (leave it None)"
+                )
+            separate_givers = False
+        if cost_units not in COST_UNITS:
+            raise ValueError(f"cost_units must be 'incentive' or 'sigmoid', got {cost_units!r}")
+        if outer_epsilon is not None:
+            if isinstance(outer_epsilon, bool) or not isinstance(outer_epsilon, (int, float)):
+                raise ValueError(f"outer_epsilon must be None or a number in [0, 1], got {outer_epsilon!r}")
+            if not 0.0 <= outer_epsilon <= 1.0:
+                raise ValueError(f"outer_epsilon must be in [0, 1], got {outer_epsilon}")
+            outer_epsilon = float(outer_epsilon)
         self.lookahead_mode = lookahead_mode
+        self.incentive_update = incentive_update
+        self.outer_epsilon = outer_epsilon
+        self.cost_units = cost_units
         F.check_coefficients(
             lookahead_lr=lookahead_lr, gamma=gamma, entropy_coeff=entropy_coeff, cost_coeff=cost_coeff
         )
@@ -304,15 +350,18 @@ class LIOLoss(LossModule):
         inc = self.incentive_net.functional(self.incentive_net.parameter_list(), obs, action)
         return self._replay_act(inc, td, obs, action)
 
-    def lookahead(self, tau: TensorDictBase) -> Lookahead:
+    def lookahead(self, tau: TensorDictBase, differentiable: bool = True) -> Lookahead:
         """Step 2 of LIO on τ: the differentiable one-step policy update of every agent.
 
         Returns a :class:`Lookahead` holding θ̂ as the givers model it (with graph to η) and
-        the θ̂ every agent actually reaches (detached), used to collect τ̂.
+        the θ̂ every agent actually reaches (detached), used to collect τ̂. With
+        ``differentiable=False`` the givers' model carries no graph (values only): what the
+        coupled update needs, since :meth:`giver_losses` rebuilds the graph for every giver.
         """
         obs, action, reward, valid = self._read(tau)
-        inc = self.incentive_net.functional(self.incentive_net.parameter_list(), obs, action)
-        inc = self._replay_act(inc, tau, obs, action)
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            inc = self.incentive_net.functional(self.incentive_net.parameter_list(), obs, action)
+            inc = self._replay_act(inc, tau, obs, action)
         theta = self.policy_net.parameter_list()
         beta = self.lookahead_lr
         p = self.n_param_dims
@@ -329,6 +378,9 @@ class LIOLoss(LossModule):
             g = 1
             matrices = inc.unsqueeze(0)
         learning_reward, scale = self._learn_view(matrices, reward.unsqueeze(0), model=True)
+        if not differentiable:
+            la = self._first_order_lookahead(obs, action, reward, valid, inc, matrices, learning_reward, scale, g)
+            return la._replace(incentive=inc.detach(), inner=None, objective=la.objective.detach())
         if self.lookahead_mode == "first_order":
             return self._first_order_lookahead(
                 obs, action, reward, valid, inc, matrices, learning_reward, scale, g
@@ -394,7 +446,9 @@ class LIOLoss(LossModule):
             theta = [t.detach() for t in self.policy_net.parameter_list()]
             kernel = gradient_kernel(
                 self.policy_net.log_prob_grad_features(theta, obs, action),
-                self.policy_net.log_prob_grad_features(la.model_params, obs_h, action_h),
+                self.policy_net.log_prob_grad_features(
+                    la.model_params, obs_h, action_h, epsilon=self.outer_epsilon
+                ),
             )  # [P·N(j), R, R̂]
             ret_h = F.discounted_returns(reward_h, self.gamma, valid_h) * valid_h.unsqueeze(
                 -1
@@ -418,10 +472,12 @@ class LIOLoss(LossModule):
         # the value of Σ_i loss_i, the gradient of the bilevel objective
         return value + (surrogate - surrogate.detach())
 
-    def _outer_value(self, theta_hat, obs, action, reward, valid, g) -> torch.Tensor:
-        """Σ_i loss_i with θ̂ given as ``g`` giver copies."""
+    def _outer_value(self, theta_hat, obs, action, reward, valid, g, giver: int | None = None) -> torch.Tensor:
+        """Σ_i loss_i with θ̂ given as ``g`` giver copies (only loss_giver if ``giver`` is given)."""
         n, p = self.n_agents, self.n_param_dims
-        probs = self.policy_net.functional(theta_hat, obs.unsqueeze(0), n_param_dims=p + 1)
+        probs = self.policy_net.functional(
+            theta_hat, obs.unsqueeze(0), epsilon=self.outer_epsilon, n_param_dims=p + 1
+        )
         logp, _ = F.log_prob_and_entropy(probs, action.unsqueeze(0).expand(g, *action.shape))
         logp = logp * valid.unsqueeze(-1)
         returns = F.discounted_returns(reward, self.gamma, valid)  # giver's extrinsic return
@@ -432,7 +488,8 @@ class LIOLoss(LossModule):
             offdiag = (~torch.eye(n, dtype=torch.bool, device=logp.device)).to(logp.dtype)
             offdiag = offdiag.view(n, *([1] * (logp.dim() - 2)), n)
             others = (logp * offdiag).sum(-1).movedim(0, -1)  # [*B, T, N(i)]
-        return F.reduce_episodes(-(others * returns), p, 1).sum()
+        per_giver = F.reduce_episodes(-(others * returns), p, 1)  # [*P, N(i)]
+        return per_giver.sum() if giver is None else per_giver[..., giver].sum()
 
     def acting_policy(self, lookahead: Lookahead) -> PolicyNet:
         """A copy of the policy network holding θ̂ (``lookahead.next_params``), to collect τ̂.
@@ -464,10 +521,59 @@ class LIOLoss(LossModule):
         if self.cost_coeff == 0.0:
             return torch.zeros((), dtype=lookahead.incentive.dtype, device=lookahead.incentive.device)
         _, _, _, valid = self._read(tau)
-        inc = lookahead.incentive
+        return self._cost(lookahead.incentive, valid).sum()
+
+    def _cost(self, inc: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Per-giver cost of giving ``[*P, N(i)]`` of ``[*B, T, N, N]`` incentives (``cost_units``)."""
         disc = F.discount_weights(inc.shape[-3], self.gamma, inc.dtype, inc.device)
         per_step = inc.abs().sum(-1) * (disc.unsqueeze(-1) * valid.unsqueeze(-1))
-        return self.cost_coeff * F.reduce_episodes(per_step, self.n_param_dims, 1).sum()
+        coeff = self.cost_coeff / (self.incentive_net.r_max if self.cost_units == "sigmoid" else 1.0)
+        return coeff * F.reduce_episodes(per_step, self.n_param_dims, 1)
+
+    def giver_losses(
+        self,
+        tensordict: TensorDictBase,
+        giver: int,
+        policy_params: Sequence[torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loss_giver, cost_giver)`` of the coupled rule, rebuilt at the current parameters.
+
+        θ̂ of every recipient is recomputed from ``policy_params`` (default: θ) and the
+        incentives of *all* givers at the current η (their real networks, act-time replay
+        applied), with ``create_graph=True``; loss_giver is giver's outer loss through that θ̂
+        on τ̂, cost_giver its cost of giving on τ. Both carry graph to η and to
+        ``policy_params``: differentiating loss_giver with respect to every η and θ is one step
+        of the reference's ``Adam.minimize(loss_i)`` (docs/SCIENCE.md §3). Summed over seeds.
+
+        Args:
+            tensordict: τ and τ̂ under the ``pre`` / ``post`` keys.
+            giver: the agent whose losses are returned.
+            policy_params: the policy parameters to build θ̂ from (the coupled update passes the
+                working copy that the previous givers' optimisers have moved).
+        """
+        if isinstance(giver, bool) or not isinstance(giver, int) or not 0 <= giver < self.n_agents:
+            raise ValueError(f"giver must be an agent index in [0, {self.n_agents}), got {giver!r}")
+        pre = tensordict.get(self.tensor_keys.pre)
+        post = tensordict.get(self.tensor_keys.post)
+        obs, action, reward, valid = self._read(pre)
+        inc = self.incentive_net.functional(self.incentive_net.parameter_list(), obs, action)
+        inc = self._replay_act(inc, pre, obs, action)
+        learning_reward, scale = self._learn_view(inc.unsqueeze(0), reward.unsqueeze(0), model=True)
+        theta = self.policy_net.parameter_list() if policy_params is None else list(policy_params)
+        p = self.n_param_dims
+        theta_in = [t.unsqueeze(0) for t in theta]
+        j_model = self._inner_objective(
+            theta_in, obs.unsqueeze(0), action.unsqueeze(0), learning_reward, valid.unsqueeze(0), scale, p + 1
+        )
+        grads = torch.autograd.grad(j_model.sum(), theta_in, create_graph=True)
+        theta_hat = F.sgd_step(theta_in, grads, self.lookahead_lr)
+        obs_h, action_h, reward_h, valid_h = self._read(post)
+        loss = self._outer_value(theta_hat, obs_h, action_h, reward_h, valid_h, 1, giver=giver)
+        if self.cost_coeff == 0.0:
+            cost = torch.zeros((), dtype=loss.dtype, device=loss.device)
+        else:
+            cost = self._cost(inc, valid)[..., giver].sum()
+        return loss, cost
 
     def forward(self, tensordict: TensorDictBase, lookahead: Lookahead | None = None) -> TensorDictBase:
         """Compute the LIO losses from ``tensordict[pre]`` (τ) and ``tensordict[post]`` (τ̂).

@@ -19,7 +19,7 @@ from pimbot_rl.objectives.lio import _as_tuple, find_submodule
 
 
 class PGLoss(LossModule):
-    """Independent REINFORCE on each agent's extrinsic return (the PG baseline of LIO, SPEC §3).
+    """Independent REINFORCE on each agent's extrinsic return (the PG baseline of LIO, docs/SCIENCE.md §3.11).
 
     Every agent maximises ``J = Σ_t log π(a_t|o_t)·G_t + c_H·H_t`` with ``G_t`` its discounted
     extrinsic reward-to-go; the LIO trainer steps θ with plain SGD of size ``lr_actor``.

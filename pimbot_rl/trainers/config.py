@@ -62,7 +62,7 @@ class EnvConfig:
 
 @dataclass
 class AlgorithmConfig:
-    """LIO / PG hyperparameters (defaults: the Escape Room reference values, SPEC §3)."""
+    """LIO / PG hyperparameters (defaults: the Escape Room reference values, docs/SCIENCE.md §3.10)."""
 
     name: str = "lio"
     """``lio`` or ``pg``"""
@@ -98,6 +98,18 @@ class AlgorithmConfig:
     """how the incentive gradient goes through θ̂: ``first_order`` (per-agent gradient kernels,
     no second-order graph; ~1.5x faster with 4 agents) or ``create_graph`` (the double-backward
     reference); both give the same gradient (tested to 1e-9)"""
+    incentive_update: str = "own"
+    """which parameters a giver's incentive loss moves (docs/SCIENCE.md §3): ``own`` (the paper:
+    only its η) or ``coupled`` (the reference code: every η and the recipients' θ, agent after
+    agent, one Adam each; needs ``lookahead_mode=create_graph``)"""
+    outer_epsilon: float | None = None
+    """ε of the policy mixture in the outer log-probability of the incentive loss (null: the
+    current ε; 0: the plain softmax, as the reference code)"""
+    adam_eps_style: str = "torch"
+    """``torch`` or ``tf`` (TensorFlow 1's Adam: ε added before the bias correction)"""
+    cost_units: str = "incentive"
+    """``incentive`` (cost on the incentives sent) or ``sigmoid`` (the reference: on the sigmoid
+    output, before ×R_max)"""
 
 
 @dataclass
@@ -210,6 +222,22 @@ class TrainConfig:
                 raise ConfigError(f"env.{name}: expected a mapping with string keys, got {value!r}")
         _choice("algorithm.name", a.name, ALGORITHMS)
         _choice("algorithm.lookahead_mode", a.lookahead_mode, ("first_order", "create_graph"))
+        _choice("algorithm.incentive_update", a.incentive_update, ("own", "coupled"))
+        _choice("algorithm.adam_eps_style", a.adam_eps_style, ("torch", "tf"))
+        _choice("algorithm.cost_units", a.cost_units, ("incentive", "sigmoid"))
+        if a.outer_epsilon is not None:
+            _unit("algorithm.outer_epsilon", a.outer_epsilon)
+        if a.incentive_update == "coupled":
+            if a.lookahead_mode != "create_graph":
+                raise ConfigError(
+                    "algorithm.incentive_update=coupled needs algorithm.lookahead_mode=create_graph "
+                    f"(got {a.lookahead_mode!r}); the preset algorithm=lio_reference sets both"
+                )
+            if a.separate_givers:
+                raise ConfigError(
+                    "algorithm.separate_givers=true contradicts algorithm.incentive_update=coupled "
+                    "(every θ̂ is built from all givers' incentives); leave it null"
+                )
         for name in ("policy_hidden", "incentive_hidden"):
             sizes = getattr(a, name)
             if (

@@ -1,6 +1,6 @@
 """The LIO / PG training loop with vectorised seeds, evaluation, logging and checkpoints.
 
-One iteration (SPEC §3, steps 1–5) for all ``S`` seeds at once::
+One iteration (docs/SCIENCE.md §3.2, steps 1–5) for all ``S`` seeds at once::
 
     τ  = rollout(θ, η)                   # act-time manipulations applied while acting
     la = LIOLoss.lookahead(τ)            # θ̂ (graph to η) + the θ̂ each agent actually reaches
@@ -36,6 +36,7 @@ from pimbot_rl.envs.registry import make_core
 from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
 from pimbot_rl.objectives.lio import LIOLoss
 from pimbot_rl.objectives.pg import PGLoss
+from pimbot_rl.objectives.updates import IncentiveUpdater
 from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers.config import ConfigError, TrainConfig
 from pimbot_rl.trainers.metrics import episode_metrics
@@ -91,13 +92,24 @@ class Callback:
 
 
 def metric_columns(game: str, n_agents: int, extras: Sequence[str] = ()) -> list[str]:
-    """Column order of ``eval.csv`` for a game with ``n_agents`` agents."""
+    """Column order of ``eval.csv`` for a game with ``n_agents`` agents.
+
+    The ``received_<i>_<action>`` columns (see :mod:`pimbot_rl.trainers.metrics`) come last, so
+    the columns before them are those of older runs, in the same order.
+
+    Examples:
+        >>> metric_columns("ipd", 2)[-4:]
+        ['received_0_coop', 'received_0_defect', 'received_1_coop', 'received_1_defect']
+    """
+    from pimbot_rl.trainers.metrics import action_names
+
     cols = ["episode", "seed", "collective_return", "success_rate", "steps", "epsilon"]
     per_agent = ["return", "total_return", "given", "received"]
     per_agent += ["coop"] if game == "ipd" else ["lever", "door"]
     per_agent += list(extras)
     for name in per_agent:
         cols += [f"{name}_{i}" for i in range(n_agents)]
+    cols += [f"received_{i}_{a}" for i in range(n_agents) for a in action_names(game)]
     return cols
 
 
@@ -193,11 +205,17 @@ class Trainer:
                 lookahead_models_adversary=a.lookahead_models_adversary,
                 separate_givers=a.separate_givers,
                 lookahead_mode=a.lookahead_mode,
+                incentive_update=a.incentive_update,
+                outer_epsilon=a.outer_epsilon,
+                cost_units=a.cost_units,
             )
             self.loss.diagnostics = False
-            eta = self.incentive.parameter_list()
-            self.opt_incentive = torch.optim.Adam(eta, lr=a.lr_incentive, fused=True)
-            self.opt_cost = torch.optim.Adam(eta, lr=a.lr_cost, fused=True) if a.cost_coeff > 0 else None
+            self.updater: IncentiveUpdater | None = IncentiveUpdater(
+                self.loss,
+                lr_incentive=a.lr_incentive,
+                lr_cost=a.lr_cost,
+                adam_eps_style=a.adam_eps_style,
+            )
         else:
             self.loss = PGLoss(
                 self.policy,
@@ -205,7 +223,7 @@ class Trainer:
                 entropy_coeff=a.entropy_coeff,
                 learn_transforms=self.learn_transforms,
             )
-            self.opt_incentive = self.opt_cost = None
+            self.updater = None
         self._transforms = [*self.act_transforms, *self.learn_transforms]
         # training rollouts may skip the incentive network when nothing reads what was sent:
         # observations that do not show incentives, no transform and no defence statistics
@@ -244,8 +262,11 @@ class Trainer:
             "incentive": []
             if self.incentive is None
             else [p.detach().clone() for p in self.incentive.parameter_list()],
-            "opt_incentive": None if self.opt_incentive is None else self.opt_incentive.state_dict(),
-            "opt_cost": None if self.opt_cost is None else self.opt_cost.state_dict(),
+            **(
+                {"opt_incentive": None, "opt_cost": None}
+                if self.updater is None
+                else self.updater.state_dict()
+            ),
             "streams": self.streams.state_dict(),
             "eval_streams": self.eval_streams.state_dict(),
             "generator": self.generator.get_state(),
@@ -289,10 +310,8 @@ class Trainer:
                     raise rio.CheckpointError(f"{source}: {name} parameters are not finite (NaN/inf)")
                 for p, s in zip(params, saved_params):
                     p.copy_(s)
-        if self.opt_incentive is not None:
-            self.opt_incentive.load_state_dict(state["opt_incentive"])
-        if self.opt_cost is not None:
-            self.opt_cost.load_state_dict(state["opt_cost"])
+        if self.updater is not None:
+            self.updater.load_state_dict(state)
         self.streams.load_state_dict(state["streams"])
         self.eval_streams.load_state_dict(state["eval_streams"])
         self.generator.set_state(state["generator"])
@@ -329,10 +348,9 @@ class Trainer:
         out = [p.detach() for p in self.policy.parameter_list()]
         if self.incentive is not None:
             out += [p.detach() for p in self.incentive.parameter_list()]
-        for opt in (self.opt_incentive, self.opt_cost):
-            if opt is not None:
-                for st in opt.state.values():
-                    out += [v for k, v in st.items() if k != "step" and isinstance(v, torch.Tensor)]
+        for _, opt in self._optimizers():
+            for st in opt.state.values():
+                out += [v for k, v in st.items() if k != "step" and isinstance(v, torch.Tensor)]
         return [t for t in out if t.dim() >= 1 and t.shape[0] == self.n_seeds]
 
     def _nonfinite_state(self) -> list[str]:
@@ -343,8 +361,8 @@ class Trainer:
             bool(torch.isfinite(p).all()) for p in self.incentive.parameter_list()
         ):
             bad.append("incentive parameters")
-        for name, opt in (("incentive optimiser", self.opt_incentive), ("cost optimiser", self.opt_cost)):
-            if opt is not None and not all(
+        for name, opt in self._optimizers():
+            if not all(
                 bool(torch.isfinite(v).all())
                 for st in opt.state.values()
                 for v in st.values()
@@ -352,6 +370,9 @@ class Trainer:
             ):
                 bad.append(f"{name} state")
         return bad
+
+    def _optimizers(self) -> list[tuple[str, torch.optim.Optimizer]]:
+        return [] if self.updater is None else self.updater.optimizers()
 
     def _nonfinite_seeds(self) -> list[int]:
         """The seeds whose parameters, optimiser state or last rollout hold a NaN/inf."""
@@ -432,23 +453,11 @@ class Trainer:
                 for p, g in zip(theta, grads):
                     p.sub_(self.cfg.algorithm.lr_actor * g)
             return {"loss_actor": out["loss_actor"].detach()}
-        la = self.loss.lookahead(tau)
+        la = self.loss.lookahead(tau, differentiable=self.loss.incentive_update == "own")
         tau_hat = self._rollout(batch, self.streams, eps, params=la.next_params, training=True)
-        out = self.loss(TensorDict(pre=tau, post=tau_hat, batch_size=[]), lookahead=la)
-        eta = self.incentive.parameter_list()
-        g_inc = torch.autograd.grad(out["loss_incentive"], eta, retain_graph=self.opt_cost is not None)
-        g_cost = torch.autograd.grad(out["loss_cost"], eta) if self.opt_cost is not None else None
-        for p, g in zip(eta, g_inc):
-            p.grad = g
-        self.opt_incentive.step()
-        if g_cost is not None:
-            for p, g in zip(eta, g_cost):
-                p.grad = g
-            self.opt_cost.step()
-        for p in eta:
-            p.grad = None
+        losses = self.updater.step(tau, tau_hat, la)
         self.loss.apply_update(la)
-        return {k: out[k].detach() for k in ("loss_actor", "loss_incentive", "loss_cost")}
+        return {"loss_actor": -la.objective.detach().sum(), **losses}
 
     @torch.no_grad()
     def evaluate(self) -> dict[str, torch.Tensor]:

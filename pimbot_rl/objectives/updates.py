@@ -1,0 +1,188 @@
+"""Step 4 of LIO: the incentive (and cost-of-giving) optimisers, per-giver or coupled.
+
+:class:`IncentiveUpdater` owns the Adam optimisers of η and applies one of the two incentive
+update rules of docs/SCIENCE.md §3 after :class:`~pimbot_rl.objectives.LIOLoss` has built τ
+and τ̂:
+
+``"own"`` (the paper's description)
+    one Adam on Σ_i loss_i, where giver i's gradient comes from its own loss only (the loss
+    makes sure of that), and a second Adam on the cost of giving.
+``"coupled"`` (the reference code)
+    agent after agent, in index order: giver i's Adam steps *every* η and the recipients' θ on
+    loss_i, rebuilt at the parameters the previous givers left, and giver i's cost Adam steps
+    η_i on its cost. Each agent owns its two optimisers, so each keeps its own moment slots
+    for every tensor. The θ moved here is a working copy: θ ← θ̂ (step 5) overwrites it, as in
+    the reference, but the moves change the later givers' losses and the Adam state persists.
+
+Both compute the incentive and the cost gradient at the same η before stepping (the
+reference runs them in one racy ``sess.run``; this is its deterministic version).
+
+``adam_eps_style="tf"`` reproduces TensorFlow 1's Adam, which adds ε to √v̂ *before* the
+bias correction of the step size: torch's Adam with ε_t = ε / √(1 − β₂ᵗ) at step t.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from pimbot_rl.objectives.lio import LIOLoss, Lookahead
+
+ADAM_EPS_STYLES = ("torch", "tf")
+
+
+class IncentiveUpdater:
+    """The η optimisers of a :class:`~pimbot_rl.objectives.LIOLoss` and its update rule.
+
+    Args:
+        loss: the LIO loss; its ``incentive_update`` (``"own"`` or ``"coupled"``) picks the rule.
+
+    Keyword Args:
+        lr_incentive: Adam learning rate of the incentive objective (LIO: 1e-3).
+        lr_cost: Adam learning rate of the cost of giving (LIO: 1e-4; ignored when the loss
+            has ``cost_coeff == 0``).
+        adam_eps_style: ``"torch"`` (default) or ``"tf"`` (TensorFlow 1's ε placement).
+        eps: Adam's ε (1e-8 in both frameworks).
+        fused: use torch's fused Adam kernel (default: on CPU and CUDA).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from pimbot_rl.envs import EscapeRoomEnv
+        >>> from pimbot_rl.modules import IncentiveNet, PolicyNet, make_lio_policy
+        >>> env = EscapeRoomEnv(3, 2, batch_size=(4,))
+        >>> pol, inc = PolicyNet(11, 3, 3, epsilon=0.5), IncentiveNet(11, 3, 3)
+        >>> loss = LIOLoss(pol, inc, lookahead_lr=1e-2, incentive_update="coupled")
+        >>> updater = IncentiveUpdater(loss, lr_incentive=1e-3, lr_cost=1e-4, adam_eps_style="tf")
+        >>> tau = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
+        >>> la = loss.lookahead(tau, differentiable=False)
+        >>> tau_hat = env.rollout(5, make_lio_policy(loss.acting_policy(la), inc), break_when_any_done=False)
+        >>> eta0 = [p.detach().clone() for p in inc.parameter_list()]
+        >>> out = updater.step(tau, tau_hat, la)
+        >>> sorted(out), any(bool((p != q).any()) for p, q in zip(inc.parameter_list(), eta0))
+        (['loss_cost', 'loss_incentive'], True)
+    """
+
+    def __init__(
+        self,
+        loss: LIOLoss,
+        *,
+        lr_incentive: float,
+        lr_cost: float,
+        adam_eps_style: str = "torch",
+        eps: float = 1e-8,
+        fused: bool | None = None,
+    ) -> None:
+        if adam_eps_style not in ADAM_EPS_STYLES:
+            raise ValueError(f"adam_eps_style must be 'torch' or 'tf', got {adam_eps_style!r}")
+        for name, v in (("lr_incentive", lr_incentive), ("lr_cost", lr_cost), ("eps", eps)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        self.loss = loss
+        self.mode = loss.incentive_update
+        self.adam_eps_style = adam_eps_style
+        self.eps = float(eps)
+        eta = loss.incentive_net.parameter_list()
+        if fused is None:
+            fused = eta[0].device.type in ("cpu", "cuda")
+        has_cost = loss.cost_coeff > 0
+
+        def adam(params: Sequence[torch.Tensor], lr: float) -> torch.optim.Adam:
+            return torch.optim.Adam(list(params), lr=lr, eps=self.eps, fused=fused)
+
+        if self.mode == "own":
+            self.opt_incentive = [adam(eta, lr_incentive)]
+            self.opt_cost = [adam(eta, lr_cost)] if has_cost else []
+            self.policy_work: list[torch.Tensor] = []
+        else:
+            # the recipients' θ as the givers' optimisers move it (reset to θ every iteration)
+            self.policy_work = [
+                torch.nn.Parameter(p.detach().clone()) for p in loss.policy_net.parameter_list()
+            ]
+            n = loss.n_agents
+            self.opt_incentive = [adam([*eta, *self.policy_work], lr_incentive) for _ in range(n)]
+            self.opt_cost = [adam(eta, lr_cost) for _ in range(n)] if has_cost else []
+
+    # ------------------------------------------------------------------ steps
+    def _step(self, opt: torch.optim.Adam, grads: Sequence[torch.Tensor]) -> None:
+        params = opt.param_groups[0]["params"]
+        for p, g in zip(params, grads):
+            p.grad = g
+        if self.adam_eps_style == "tf":
+            state = opt.state.get(params[0])
+            t = 1 + (int(state["step"]) if state else 0)
+            beta2 = opt.param_groups[0]["betas"][1]
+            opt.param_groups[0]["eps"] = self.eps / math.sqrt(1.0 - beta2**t)
+        opt.step()
+        for p in params:
+            p.grad = None
+
+    def step(self, tau: TensorDictBase, tau_hat: TensorDictBase, lookahead: Lookahead) -> dict[str, torch.Tensor]:
+        """Step η on the LIO losses of τ (collected with θ) and τ̂ (collected with θ̂).
+
+        ``lookahead`` is :meth:`LIOLoss.lookahead` on τ (``differentiable=False`` is enough for
+        the coupled rule, which rebuilds each giver's graph). Returns the (detached) incentive
+        and cost losses summed over givers and seeds; in coupled mode each giver's value is
+        taken at the parameters its update started from.
+        """
+        eta = self.loss.incentive_net.parameter_list()
+        if self.mode == "own":
+            out = self.loss(TensorDict(pre=tau, post=tau_hat, batch_size=[]), lookahead=lookahead)
+            cost = out["loss_cost"]
+            g_inc = torch.autograd.grad(out["loss_incentive"], eta, retain_graph=bool(self.opt_cost))
+            g_cost = torch.autograd.grad(cost, eta) if self.opt_cost else None
+            self._step(self.opt_incentive[0], g_inc)
+            if g_cost is not None:
+                self._step(self.opt_cost[0], g_cost)
+            return {"loss_incentive": out["loss_incentive"].detach(), "loss_cost": cost.detach()}
+        with torch.no_grad():
+            for w, p in zip(self.policy_work, self.loss.policy_net.parameter_list()):
+                w.copy_(p)
+        data = TensorDict(pre=tau, post=tau_hat, batch_size=[])
+        total_inc, total_cost = 0.0, 0.0
+        for i in range(self.loss.n_agents):
+            loss_i, cost_i = self.loss.giver_losses(data, i, self.policy_work)
+            g_inc = torch.autograd.grad(loss_i, [*eta, *self.policy_work], retain_graph=bool(self.opt_cost))
+            if self.opt_cost:
+                g_cost = torch.autograd.grad(cost_i, eta)
+            self._step(self.opt_incentive[i], g_inc)
+            if self.opt_cost:
+                self._step(self.opt_cost[i], g_cost)
+            total_inc = total_inc + loss_i.detach()
+            total_cost = total_cost + cost_i.detach()
+        return {"loss_incentive": total_inc, "loss_cost": total_cost}
+
+    # --------------------------------------------------------------- state
+    def optimizers(self) -> list[tuple[str, torch.optim.Optimizer]]:
+        """``(name, optimizer)`` of every optimiser (for finiteness checks and checkpoints)."""
+        out = [(f"incentive optimiser {i}", o) for i, o in enumerate(self.opt_incentive)]
+        out += [(f"cost optimiser {i}", o) for i, o in enumerate(self.opt_cost)]
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        """Optimiser states. In ``own`` mode the layout of earlier checkpoints
+        (``opt_incentive`` / ``opt_cost`` single states) is kept."""
+        if self.mode == "own":
+            return {
+                "opt_incentive": self.opt_incentive[0].state_dict(),
+                "opt_cost": self.opt_cost[0].state_dict() if self.opt_cost else None,
+            }
+        return {
+            "opt_incentive": [o.state_dict() for o in self.opt_incentive],
+            "opt_cost": [o.state_dict() for o in self.opt_cost],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        inc, cost = state["opt_incentive"], state["opt_cost"]
+        if self.mode == "own":
+            inc, cost = [inc], ([] if cost is None else [cost])
+        if not isinstance(inc, list) or len(inc) != len(self.opt_incentive):
+            raise ValueError(f"expected {len(self.opt_incentive)} incentive optimiser states ({self.mode} update)")
+        if not isinstance(cost, list) or len(cost) != len(self.opt_cost):
+            raise ValueError(f"expected {len(self.opt_cost)} cost optimiser states ({self.mode} update)")
+        for o, s in zip([*self.opt_incentive, *self.opt_cost], [*inc, *cost]):
+            o.load_state_dict(s)
