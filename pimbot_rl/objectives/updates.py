@@ -121,7 +121,9 @@ class IncentiveUpdater:
         for p in params:
             p.grad = None
 
-    def step(self, tau: TensorDictBase, tau_hat: TensorDictBase, lookahead: Lookahead) -> dict[str, torch.Tensor]:
+    def step(
+        self, tau: TensorDictBase, tau_hat: TensorDictBase, lookahead: Lookahead
+    ) -> dict[str, torch.Tensor]:
         """Step η on the LIO losses of τ (collected with θ) and τ̂ (collected with θ̂).
 
         ``lookahead`` is :meth:`LIOLoss.lookahead` on τ (``differentiable=False`` is enough for
@@ -181,7 +183,9 @@ class IncentiveUpdater:
         if self.mode == "own":
             inc, cost = [inc], ([] if cost is None else [cost])
         if not isinstance(inc, list) or len(inc) != len(self.opt_incentive):
-            raise ValueError(f"expected {len(self.opt_incentive)} incentive optimiser states ({self.mode} update)")
+            raise ValueError(
+                f"expected {len(self.opt_incentive)} incentive optimiser states ({self.mode} update)"
+            )
         if not isinstance(cost, list) or len(cost) != len(self.opt_cost):
             raise ValueError(f"expected {len(self.opt_cost)} cost optimiser states ({self.mode} update)")
         for o, s in zip([*self.opt_incentive, *self.opt_cost], [*inc, *cost]):

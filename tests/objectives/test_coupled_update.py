@@ -118,7 +118,9 @@ def test_every_sequential_step_follows_the_true_coupled_gradient(n, m, cost):
         work_now = [w.detach().clone() for w in work]
         for _ in range(3):
             if kind == "inc":
-                direction = [torch.randn(p.shape, generator=gen, dtype=p.dtype) for p in [*eta_now, *work_now]]
+                direction = [
+                    torch.randn(p.shape, generator=gen, dtype=p.dtype) for p in [*eta_now, *work_now]
+                ]
 
                 def f(ps):
                     return _true_coupled_loss(loss, td, giver, ps[:n_eta], ps[n_eta:])
@@ -157,9 +159,7 @@ def test_coupled_moves_every_giver_while_own_moves_only_its_own():
     assert all(torch.equal(a, b) for a, b in zip(eta0, inc.parameter_list()))
     own = LIOLoss(loss.policy_net, inc, lookahead_lr=0.5, entropy_coeff=0.01, cost_coeff=0.0)
     g_own = torch.autograd.grad(own(td)["loss_incentive"], inc.parameter_list())
-    g_sum = torch.autograd.grad(
-        sum(loss.giver_losses(td, i)[0] for i in range(3)), inc.parameter_list()
-    )
+    g_sum = torch.autograd.grad(sum(loss.giver_losses(td, i)[0] for i in range(3)), inc.parameter_list())
     assert any(not torch.allclose(a, b) for a, b in zip(g_own, g_sum))
 
 
@@ -174,7 +174,9 @@ def test_coupled_options_are_validated():
     with pytest.raises(ValueError, match="cost_units"):
         LIOLoss(pol, inc, lookahead_lr=1e-3, cost_units="reward")
     with pytest.raises(ValueError, match="adam_eps_style"):
-        IncentiveUpdater(LIOLoss(pol, inc, lookahead_lr=1e-3), lr_incentive=1e-3, lr_cost=0, adam_eps_style="jax")
+        IncentiveUpdater(
+            LIOLoss(pol, inc, lookahead_lr=1e-3), lr_incentive=1e-3, lr_cost=0, adam_eps_style="jax"
+        )
     with pytest.raises(ValueError, match="giver"):
         _, _, loss, td = _make(3, 2)
         loss.giver_losses(td, 3)
@@ -206,7 +208,12 @@ def test_tf_style_adam_is_torch_adam_with_a_bias_corrected_epsilon():
 
 def _train(tmp_path, name, **kw) -> pd.DataFrame:
     base = dict(
-        n_seeds=2, episodes=200, eval_every=50, n_eval=4, checkpoint_every=200, progress=False,
+        n_seeds=2,
+        episodes=200,
+        eval_every=50,
+        n_eval=4,
+        checkpoint_every=200,
+        progress=False,
         run_dir=str(tmp_path / name),
     )
     base.update(kw)
@@ -232,7 +239,10 @@ def test_own_and_coupled_are_the_same_update_with_two_agents(ipd):
         loss = LIOLoss(pol, inc, lookahead_lr=0.5, incentive_update=mode, **kw)
         upd = IncentiveUpdater(loss, lr_incentive=0.01, lr_cost=0.01, adam_eps_style="tf")
         for it in range(4):  # several iterations: the Adam moments must agree too
-            tau, tau_hat = _random_rollout(env, 2, 10 + it, n_actions), _random_rollout(env, 2, 20 + it, n_actions)
+            tau, tau_hat = (
+                _random_rollout(env, 2, 10 + it, n_actions),
+                _random_rollout(env, 2, 20 + it, n_actions),
+            )
             la = loss.lookahead(tau, differentiable=mode == "own")
             upd.step(tau, tau_hat, la)
             loss.apply_update(la)
