@@ -379,7 +379,9 @@ class LIOLoss(LossModule):
             matrices = inc.unsqueeze(0)
         learning_reward, scale = self._learn_view(matrices, reward.unsqueeze(0), model=True)
         if not differentiable:
-            la = self._first_order_lookahead(obs, action, reward, valid, inc, matrices, learning_reward, scale, g)
+            la = self._first_order_lookahead(
+                obs, action, reward, valid, inc, matrices, learning_reward, scale, g
+            )
             return la._replace(incentive=inc.detach(), inner=None, objective=la.objective.detach())
         if self.lookahead_mode == "first_order":
             return self._first_order_lookahead(
@@ -472,7 +474,9 @@ class LIOLoss(LossModule):
         # the value of Σ_i loss_i, the gradient of the bilevel objective
         return value + (surrogate - surrogate.detach())
 
-    def _outer_value(self, theta_hat, obs, action, reward, valid, g, giver: int | None = None) -> torch.Tensor:
+    def _outer_value(
+        self, theta_hat, obs, action, reward, valid, g, giver: int | None = None
+    ) -> torch.Tensor:
         """Σ_i loss_i with θ̂ given as ``g`` giver copies (only loss_giver if ``giver`` is given)."""
         n, p = self.n_agents, self.n_param_dims
         probs = self.policy_net.functional(
