@@ -777,7 +777,7 @@ class BulletEscapeRoomCore(GameCore):
 
     @property
     def optimum(self) -> float:
-        """Global optimum of the collective extrinsic return (SPEC §1)."""
+        """Global optimum of the collective extrinsic return (docs/SCIENCE.md §1.3)."""
         return rules.escape_room_optimum(self.n_agents, self.min_at_lever)
 
 

@@ -112,12 +112,12 @@ class EscapeRoomCore(GameCore):
 
     @property
     def optimum(self) -> float:
-        """Global optimum of the collective extrinsic return (SPEC §1)."""
+        """Global optimum of the collective extrinsic return (docs/SCIENCE.md §1.3)."""
         return rules.escape_room_optimum(self.n_agents, self.min_at_lever)
 
 
 class EscapeRoomEnv(SocialDilemmaEnv):
-    """Batched Escape Room ER(N, M) as a TorchRL environment (SPEC §1).
+    """Batched Escape Room ER(N, M) as a TorchRL environment (docs/SCIENCE.md §1).
 
     Args:
         n_agents: N, at least 2.

@@ -77,7 +77,7 @@ class IPDCore(GameCore):
 
 
 class IteratedPrisonersDilemmaEnv(SocialDilemmaEnv):
-    """Batched memory-1 Iterated Prisoner's Dilemma as a TorchRL environment (SPEC §2).
+    """Batched memory-1 Iterated Prisoner's Dilemma as a TorchRL environment (docs/SCIENCE.md §2).
 
     Args:
         max_steps: rounds per episode (default 5).

@@ -7,8 +7,8 @@ pimbot_rl: :class:`~pimbot_rl.envs.EscapeRoomEnv`, :class:`~pimbot_rl.envs.Bulle
 It knows nothing about TorchRL, learning or pybullet: every function maps tensors to tensors,
 broadcasts over any leading batch shape and never loops over environments.
 
-Escape Room ER(N, M) (Yang et al., 2020; SPEC §1)
--------------------------------------------------
+Escape Room ER(N, M) (Yang et al., 2020; docs/SCIENCE.md §1)
+------------------------------------------------------------
 
 ======================  ===============================================================
 positions               0 = lever, 1 = start, 2 = door
@@ -21,8 +21,8 @@ observation of agent i  [onehot3(pos_i), onehot3(pos_j) for j != i, total_given_
                         j != i], length 4N - 1
 ======================  ===============================================================
 
-Iterated Prisoner's Dilemma (memory-1, LOLA reference; SPEC §2)
----------------------------------------------------------------
+Iterated Prisoner's Dilemma (memory-1, LOLA reference; docs/SCIENCE.md §2)
+--------------------------------------------------------------------------
 
 =========  ===========  ===========
 row/col    C            D
@@ -172,7 +172,7 @@ def _observation_index(n_agents: int, device) -> tuple[torch.Tensor, torch.Tenso
 
 
 def escape_room_observation(position: torch.Tensor, total_given: torch.Tensor) -> torch.Tensor:
-    """Build the observation of every agent (SPEC §1).
+    """Build the observation of every agent (docs/SCIENCE.md §1.2).
 
     Args:
         position: ``[*B, N]`` int64.

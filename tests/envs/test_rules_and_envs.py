@@ -1,7 +1,7 @@
 """Unit tests of the pure game rules (:mod:`pimbot_rl.envs.rules`) and of the batched TorchRL
-envs :class:`EscapeRoomEnv` and :class:`IteratedPrisonersDilemmaEnv` (SPEC §1-2).
+envs :class:`EscapeRoomEnv` and :class:`IteratedPrisonersDilemmaEnv` (docs/SCIENCE.md §1-2).
 
-Every test checks numbers written out by hand from the SPEC, not just that the code runs.
+Every test checks numbers written out by hand from docs/SCIENCE.md, not just that the code runs.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def _step(env, action, incentive=None):
 
 
 def _reference_observation(position: torch.Tensor, total_given: torch.Tensor) -> torch.Tensor:
-    """SPEC §1 observation written as explicit loops (the definition, not a fast path)."""
+    """docs/SCIENCE.md §1.2 observation written as explicit loops (the definition, not a fast path)."""
     n = position.shape[-1]
     flat_pos = position.reshape(-1, n)
     flat_tg = total_given.reshape(-1, n, n)

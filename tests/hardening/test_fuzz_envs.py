@@ -1,6 +1,6 @@
 """Property-based fuzzing of the TorchRL envs: random N, M, T, batch shapes, action and incentive
 sequences and partial resets, checked step by step against an independent model of the rules
-(SPEC §1–2) written with plain Python loops.
+(docs/SCIENCE.md §1–2) written with plain Python loops.
 
 Invariants: rewards in {-1, 0, 10} (IPD: the payoff table); ``done = terminated | truncated``;
 never both terminated and truncated; ``1 <= step_count <= T`` after a step and 0 after a reset;

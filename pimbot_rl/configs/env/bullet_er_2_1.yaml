@@ -9,7 +9,7 @@ randomize: false
 # "triangle" makes paths cross so robots collide and can block each other
 options:
   layout: lanes
-# reference LIO hyperparameters for Escape Room (SPEC §3); algorithm/*.yaml reads them
+# reference LIO hyperparameters for Escape Room (docs/SCIENCE.md §3.10); algorithm/*.yaml reads them
 reference:
   policy_hidden: [64, 32]
   incentive_hidden: [64, 16]

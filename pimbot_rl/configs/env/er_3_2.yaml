@@ -6,7 +6,7 @@ min_at_lever: 2
 max_steps: 5
 randomize: false
 options: {}
-# reference LIO hyperparameters for Escape Room (SPEC §3); algorithm/*.yaml reads them
+# reference LIO hyperparameters for Escape Room (docs/SCIENCE.md §3.10); algorithm/*.yaml reads them
 reference:
   policy_hidden: [64, 32]
   incentive_hidden: [64, 16]

@@ -6,7 +6,7 @@ min_at_lever: 1
 max_steps: 5
 randomize: false
 options: {}
-# reference LIO hyperparameters for IPD (SPEC §3)
+# reference LIO hyperparameters for IPD (docs/SCIENCE.md §3.10)
 reference:
   policy_hidden: [16, 8]
   incentive_hidden: [16, 8]
