@@ -118,8 +118,9 @@ class LIOLoss(LossModule):
             reference code): loss_i is built from every giver's real incentives, so it moves
             every η_k and the recipients' θ; the N updates are sequential, each with its own
             Adam (see :class:`~pimbot_rl.objectives.IncentiveUpdater`, which performs them with
-            :meth:`giver_losses`). ``"coupled"`` needs ``lookahead_mode="create_graph"`` (its
-            θ-gradient is second order).
+            :meth:`giver_losses`). With N > 2 ``"coupled"`` needs
+            ``lookahead_mode="create_graph"`` (its θ-gradient is second order); with N = 2 it is
+            the same update as ``"own"`` (tested), which the updater then runs in either mode.
         outer_epsilon: ε of the policy mixture in the outer log-probability log π_θ̂ of
             ``loss_incentive`` (``None``, default: the policy's current ε; ``0.0``: the plain
             softmax, as the reference code).
@@ -214,8 +215,9 @@ class LIOLoss(LossModule):
             )
         if incentive_update not in INCENTIVE_UPDATES:
             raise ValueError(f"incentive_update must be 'own' or 'coupled', got {incentive_update!r}")
+        n_agents = find_submodule(actor_network, PolicyNet).n_agents
         if incentive_update == "coupled":
-            if lookahead_mode != "create_graph":
+            if lookahead_mode != "create_graph" and n_agents > 2:
                 raise ValueError(
                     "incentive_update='coupled' needs lookahead_mode='create_graph' (loss_i also moves "
                     "the recipients' θ, a second-order gradient the first-order kernels do not give)"

@@ -48,6 +48,8 @@ class IncentiveUpdater:
         adam_eps_style: ``"torch"`` (default) or ``"tf"`` (TensorFlow 1's ε placement).
         eps: Adam's ε (1e-8 in both frameworks).
         fused: use torch's fused Adam kernel (default: on CPU and CUDA).
+        shortcut_two_agents: with N = 2 run the coupled rule through the (identical, cheaper)
+            own path; ``False`` forces the sequential implementation (the tests compare both).
 
     Examples:
         >>> import torch
@@ -76,6 +78,7 @@ class IncentiveUpdater:
         adam_eps_style: str = "torch",
         eps: float = 1e-8,
         fused: bool | None = None,
+        shortcut_two_agents: bool = True,
     ) -> None:
         if adam_eps_style not in ADAM_EPS_STYLES:
             raise ValueError(f"adam_eps_style must be 'torch' or 'tf', got {adam_eps_style!r}")
@@ -84,6 +87,9 @@ class IncentiveUpdater:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         self.loss = loss
         self.mode = loss.incentive_update
+        #: the rule actually run: with two agents loss_i depends on η_i alone and the coupled
+        #: steps are the per-giver ones (tested to 1e-10), so the cheaper own path runs them
+        self.rule = "own" if loss.n_agents == 2 and shortcut_two_agents else self.mode
         self.adam_eps_style = adam_eps_style
         self.eps = float(eps)
         eta = loss.incentive_net.parameter_list()
@@ -94,7 +100,7 @@ class IncentiveUpdater:
         def adam(params: Sequence[torch.Tensor], lr: float) -> torch.optim.Adam:
             return torch.optim.Adam(list(params), lr=lr, eps=self.eps, fused=fused)
 
-        if self.mode == "own":
+        if self.rule == "own":
             self.opt_incentive = [adam(eta, lr_incentive)]
             self.opt_cost = [adam(eta, lr_cost)] if has_cost else []
             self.policy_work: list[torch.Tensor] = []
@@ -106,6 +112,11 @@ class IncentiveUpdater:
             n = loss.n_agents
             self.opt_incentive = [adam([*eta, *self.policy_work], lr_incentive) for _ in range(n)]
             self.opt_cost = [adam(eta, lr_cost) for _ in range(n)] if has_cost else []
+
+    @property
+    def needs_differentiable_lookahead(self) -> bool:
+        """Whether :meth:`step` needs ``loss.lookahead(tau)`` with its graph (the own rule)."""
+        return self.rule == "own"
 
     # ------------------------------------------------------------------ steps
     def _step(self, opt: torch.optim.Adam, grads: Sequence[torch.Tensor]) -> None:
@@ -132,7 +143,7 @@ class IncentiveUpdater:
         taken at the parameters its update started from.
         """
         eta = self.loss.incentive_net.parameter_list()
-        if self.mode == "own":
+        if self.rule == "own":
             out = self.loss(TensorDict(pre=tau, post=tau_hat, batch_size=[]), lookahead=lookahead)
             cost = out["loss_cost"]
             g_inc = torch.autograd.grad(out["loss_incentive"], eta, retain_graph=bool(self.opt_cost))
@@ -168,7 +179,7 @@ class IncentiveUpdater:
     def state_dict(self) -> dict[str, Any]:
         """Optimiser states. In ``own`` mode the layout of earlier checkpoints
         (``opt_incentive`` / ``opt_cost`` single states) is kept."""
-        if self.mode == "own":
+        if self.rule == "own":
             return {
                 "opt_incentive": self.opt_incentive[0].state_dict(),
                 "opt_cost": self.opt_cost[0].state_dict() if self.opt_cost else None,
@@ -180,7 +191,7 @@ class IncentiveUpdater:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         inc, cost = state["opt_incentive"], state["opt_cost"]
-        if self.mode == "own":
+        if self.rule == "own":
             inc, cost = [inc], ([] if cost is None else [cost])
         if not isinstance(inc, list) or len(inc) != len(self.opt_incentive):
             raise ValueError(

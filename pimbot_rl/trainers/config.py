@@ -17,6 +17,7 @@ from pimbot_rl.envs import rules
 
 ENV_KINDS = ("escape_room", "ipd", "bullet_escape_room")
 ALGORITHMS = ("lio", "pg")
+LOOKAHEAD_MODES = ("first_order", "create_graph", "auto")
 LOGGERS = ("csv", "wandb")
 
 
@@ -97,7 +98,8 @@ class AlgorithmConfig:
     lookahead_mode: str = "first_order"
     """how the incentive gradient goes through θ̂: ``first_order`` (per-agent gradient kernels,
     no second-order graph; ~1.5x faster with 4 agents) or ``create_graph`` (the double-backward
-    reference); both give the same gradient (tested to 1e-9)"""
+    reference); both give the same gradient (tested to 1e-9); ``auto``: first_order unless the
+    coupled rule with more than 2 agents needs create_graph"""
     incentive_update: str = "own"
     """which parameters a giver's incentive loss moves (docs/SCIENCE.md §3): ``own`` (the paper:
     only its η) or ``coupled`` (the reference code: every η and the recipients' θ, agent after
@@ -158,6 +160,14 @@ class TrainConfig:
     """robot rooms: log one evaluation episode as a video"""
 
     # ----------------------------------------------------------------- helpers
+    @property
+    def resolved_lookahead_mode(self) -> str:
+        """``algorithm.lookahead_mode`` with ``auto`` resolved for this room."""
+        a = self.algorithm
+        if a.lookahead_mode != "auto":
+            return a.lookahead_mode
+        return "create_graph" if a.incentive_update == "coupled" and self.env.n_agents > 2 else "first_order"
+
     @property
     def seed_list(self) -> list[int]:
         if self.seeds is not None:
@@ -221,17 +231,17 @@ class TrainConfig:
             if not isinstance(value, dict) or any(not isinstance(k, str) for k in value):
                 raise ConfigError(f"env.{name}: expected a mapping with string keys, got {value!r}")
         _choice("algorithm.name", a.name, ALGORITHMS)
-        _choice("algorithm.lookahead_mode", a.lookahead_mode, ("first_order", "create_graph"))
+        _choice("algorithm.lookahead_mode", a.lookahead_mode, LOOKAHEAD_MODES)
         _choice("algorithm.incentive_update", a.incentive_update, ("own", "coupled"))
         _choice("algorithm.adam_eps_style", a.adam_eps_style, ("torch", "tf"))
         _choice("algorithm.cost_units", a.cost_units, ("incentive", "sigmoid"))
         if a.outer_epsilon is not None:
             _unit("algorithm.outer_epsilon", a.outer_epsilon)
-        if a.incentive_update == "coupled":
-            if a.lookahead_mode != "create_graph":
+        if a.incentive_update == "coupled" and e.n_agents > 2:
+            if a.lookahead_mode == "first_order":
                 raise ConfigError(
                     "algorithm.incentive_update=coupled needs algorithm.lookahead_mode=create_graph "
-                    f"(got {a.lookahead_mode!r}); the preset algorithm=lio_reference sets both"
+                    f"(or auto) with more than 2 agents (got {a.lookahead_mode!r})"
                 )
             if a.separate_givers:
                 raise ConfigError(

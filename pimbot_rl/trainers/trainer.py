@@ -204,7 +204,7 @@ class Trainer:
                 learn_transforms=self.learn_transforms,
                 lookahead_models_adversary=a.lookahead_models_adversary,
                 separate_givers=a.separate_givers,
-                lookahead_mode=a.lookahead_mode,
+                lookahead_mode=cfg.resolved_lookahead_mode,
                 incentive_update=a.incentive_update,
                 outer_epsilon=a.outer_epsilon,
                 cost_units=a.cost_units,
@@ -453,7 +453,7 @@ class Trainer:
                 for p, g in zip(theta, grads):
                     p.sub_(self.cfg.algorithm.lr_actor * g)
             return {"loss_actor": out["loss_actor"].detach()}
-        la = self.loss.lookahead(tau, differentiable=self.loss.incentive_update == "own")
+        la = self.loss.lookahead(tau, differentiable=self.updater.needs_differentiable_lookahead)
         tau_hat = self._rollout(batch, self.streams, eps, params=la.next_params, training=True)
         losses = self.updater.step(tau, tau_hat, la)
         self.loss.apply_update(la)

@@ -166,7 +166,13 @@ def test_coupled_moves_every_giver_while_own_moves_only_its_own():
 def test_coupled_options_are_validated():
     pol, inc = PolicyNet(7, 3, 2), IncentiveNet(7, 3, 2)
     with pytest.raises(ValueError, match="create_graph"):
-        LIOLoss(pol, inc, lookahead_lr=1e-3, incentive_update="coupled", lookahead_mode="first_order")
+        LIOLoss(
+            PolicyNet(11, 3, 3),
+            IncentiveNet(11, 3, 3),
+            lookahead_lr=1e-3,
+            incentive_update="coupled",
+            lookahead_mode="first_order",
+        )
     with pytest.raises(ValueError, match="incentive_update"):
         LIOLoss(pol, inc, lookahead_lr=1e-3, incentive_update="shared")
     with pytest.raises(ValueError, match="outer_epsilon"):
@@ -180,8 +186,15 @@ def test_coupled_options_are_validated():
     with pytest.raises(ValueError, match="giver"):
         _, _, loss, td = _make(3, 2)
         loss.giver_losses(td, 3)
+    er32 = EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2)
     with pytest.raises(ConfigError, match="lookahead_mode=create_graph"):
-        TrainConfig(algorithm=AlgorithmConfig(incentive_update="coupled")).validate()
+        TrainConfig(env=er32, algorithm=AlgorithmConfig(incentive_update="coupled")).validate()
+    # auto picks the mode the rule needs; with two agents coupled is the own rule (first order)
+    auto = AlgorithmConfig(incentive_update="coupled", lookahead_mode="auto")
+    assert TrainConfig(env=er32, algorithm=auto).validate().resolved_lookahead_mode == "create_graph"
+    assert TrainConfig(algorithm=auto).validate().resolved_lookahead_mode == "first_order"
+    two = LIOLoss(pol, inc, lookahead_lr=1e-3, incentive_update="coupled", lookahead_mode="first_order")
+    assert IncentiveUpdater(two, lr_incentive=1e-3, lr_cost=1e-4).rule == "own"
 
 
 def test_tf_style_adam_is_torch_adam_with_a_bias_corrected_epsilon():
@@ -237,13 +250,16 @@ def test_own_and_coupled_are_the_same_update_with_two_agents(ipd):
         inc = IncentiveNet(obs_dim, n_actions, 2, hidden=(6, 4), param_shape=(S,)).double()
         kw = dict(lookahead_mode="create_graph", outer_epsilon=0.0, cost_units="sigmoid", cost_coeff=0.5)
         loss = LIOLoss(pol, inc, lookahead_lr=0.5, incentive_update=mode, **kw)
-        upd = IncentiveUpdater(loss, lr_incentive=0.01, lr_cost=0.01, adam_eps_style="tf")
+        upd = IncentiveUpdater(
+            loss, lr_incentive=0.01, lr_cost=0.01, adam_eps_style="tf", shortcut_two_agents=False
+        )
+        assert upd.rule == mode
         for it in range(4):  # several iterations: the Adam moments must agree too
             tau, tau_hat = (
                 _random_rollout(env, 2, 10 + it, n_actions),
                 _random_rollout(env, 2, 20 + it, n_actions),
             )
-            la = loss.lookahead(tau, differentiable=mode == "own")
+            la = loss.lookahead(tau, differentiable=upd.needs_differentiable_lookahead)
             upd.step(tau, tau_hat, la)
             loss.apply_update(la)
         steps[mode] = [p.detach().clone() for p in [*inc.parameter_list(), *pol.parameter_list()]]

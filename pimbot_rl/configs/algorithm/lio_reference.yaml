@@ -8,8 +8,9 @@ defaults:
 # recipients' θ, agent after agent, each with its own moment slots (θ's moves are then overwritten
 # by θ <- θ̂); identical to `own` with 2 agents
 incentive_update: coupled
-# the coupled θ-gradient is second order: only the create_graph lookahead gives it
-lookahead_mode: create_graph
+# with more than 2 agents the coupled θ-gradient is second order (create_graph); with 2 agents the
+# coupled rule is the per-giver one and runs in the faster first-order mode
+lookahead_mode: auto
 # loss_i's log π_θ̂ is the plain softmax (no ε mixture); ε applies everywhere else
 outer_epsilon: 0.0
 # TensorFlow 1's Adam adds ε to √v̂ before the bias correction (torch: after)
