@@ -12,14 +12,18 @@ One LIO iteration (docs/SCIENCE.md §3) with this module::
 
 The module is deliberately explicit about the second-order path: ``lookahead`` differentiates
 each recipient's policy-gradient objective with ``create_graph=True``, so ``loss_incentive``
-back-propagates through θ̂ into the incentive parameters η. With ``N > 2`` agents, giver ``i``'s
-loss must only move ``η_i`` through *its own* outer objective; the module then evaluates θ̂ in
-``N`` giver-specific copies in which the incentives of the other givers are constants (exactly
-the "decentralized" LIO of the reference code), so ``∇η_i loss_incentive = ∇η_i loss_i``.
+back-propagates through θ̂ into the incentive parameters η. With ``N > 2`` agents and the
+paper's per-giver rule (``incentive_update="own"``), giver ``i``'s loss must only move ``η_i``
+through *its own* outer objective; the module then evaluates θ̂ in ``N`` giver-specific copies in
+which the incentives of the other givers are constants, so ``∇η_i loss_incentive = ∇η_i loss_i``.
+The reference code does otherwise (``incentive_update="coupled"``, docs/SCIENCE.md §3): every
+loss_i moves every η and the recipients' θ, one giver after the other, which
+:class:`~pimbot_rl.objectives.IncentiveUpdater` performs with :meth:`LIOLoss.giver_losses`.
 
-``lookahead_mode="first_order"`` (what the trainer uses) reaches the same gradient without the
-second-order graph, through per-agent gradient kernels between τ at θ and τ̂ at θ̂; the tests
-check both modes against finite differences of the bilevel objective and against each other.
+``lookahead_mode="first_order"`` (the trainer's default for the own rule) reaches the same
+gradient without the second-order graph, through per-agent gradient kernels between τ at θ and
+τ̂ at θ̂; the tests check both modes against finite differences of the bilevel objective and
+against each other.
 """
 
 from __future__ import annotations
