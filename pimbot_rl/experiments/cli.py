@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -13,6 +14,9 @@ from pathlib import Path
 from pimbot_rl.utils import git_commit
 
 QUICK = {"episodes": 1500, "n_seeds": 3}
+DEFAULT_SEEDS = 10
+#: options of ``reproduce`` whose value is a path: the report shows them as placeholders
+PATH_OPTIONS = {"--out": "OUT", "--report-dir": "REPORT_DIR", "--extra-seeds": "EXTRA"}
 
 
 def _git_commit() -> str:
@@ -22,12 +26,76 @@ def _git_commit() -> str:
     return commit + ("+uncommitted changes" if dirty else "")
 
 
+def portable_command(argv: Sequence[str] | str, prog: str = "pimbot-rl reproduce") -> str:
+    """The command line with every absolute path replaced by a placeholder (``OUT``,
+    ``REPORT_DIR``, ``EXTRA``, or ``PATH``), so that a committed report names no path of the
+    machine it ran on; relative paths are kept.
+
+    Examples:
+        >>> portable_command(["--out", "/work/r", "--report-dir=docs/results", "--seeds", "30"])
+        'pimbot-rl reproduce --out OUT --report-dir=docs/results --seeds 30'
+    """
+    if isinstance(argv, str):
+        tokens = shlex.split(argv)
+        if tokens[: len(prog.split())] == prog.split():
+            tokens = tokens[len(prog.split()) :]
+    else:
+        tokens = list(argv)
+
+    def place(opt: str | None, value: str) -> str:
+        if not (os.path.isabs(value) or value.startswith("~")):
+            return value
+        return PATH_OPTIONS.get(opt or "", "PATH")
+
+    out, prev = [], None
+    for tok in tokens:
+        if tok.startswith("--") and "=" in tok:
+            opt, _, value = tok.partition("=")
+            out.append(f"{opt}={place(opt, value)}")
+        elif prev is not None and prev.startswith("--"):
+            out.append(place(prev, tok))
+        else:
+            out.append(place(None, tok))
+        prev = tok
+    return " ".join([prog, *(shlex.quote(t) for t in out)])
+
+
+def default_root(quick: bool, algorithm: str, seeds: int) -> Path:
+    """``runs/reproduce[-quick][-<algorithm>][-s<seeds>]``: the learner (unless ``lio``) and a
+    non-default seed count get their own root, so grids never overwrite each other's runs."""
+    name = "reproduce-quick" if quick else "reproduce"
+    if algorithm != "lio":
+        name += f"-{algorithm}"
+    if seeds != (QUICK["n_seeds"] if quick else DEFAULT_SEEDS):
+        name += f"-s{seeds}"
+    return Path("runs") / name
+
+
+def _seed_counts(root: Path) -> set[int]:
+    """How many seeds the runs already under ``root/runs`` have (their ``seeds`` list, else ``n_seeds``)."""
+    import yaml
+
+    found = set()
+    for cfg in (root / "runs").glob("*/config.yaml"):
+        try:
+            c = yaml.safe_load(cfg.read_text()) or {}
+        except (OSError, yaml.YAMLError):
+            continue
+        n = len(c["seeds"]) if isinstance(c.get("seeds"), list) else c.get("n_seeds")
+        if isinstance(n, int):
+            found.add(n)
+    return found
+
+
 def cmd_reproduce(argv: Sequence[str]) -> None:
     from pimbot_rl.experiments.grid import (
+        ALGORITHMS,
         CONDITIONS,
+        DEFAULT_ALGORITHM,
         HYDRA_LAUNCHERS,
         LAUNCHERS,
         ROOMS,
+        incentive_update_of,
         paper_grid,
         run_grid,
         run_grid_hydra,
@@ -48,7 +116,11 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         "episodes), clearly labelled as such",
     )
     p.add_argument(
-        "--out", default=None, help="root of the runs (default runs/reproduce or runs/reproduce-quick)"
+        "--out",
+        default=None,
+        help="root of the runs (default runs/reproduce, runs/reproduce-quick; with --algorithm other than lio "
+        "or a non-default --seeds the name gets -ALGORITHM and -sSEEDS, e.g. runs/reproduce-lio_reference-s30). "
+        "Use one root per seed count: a grid with other --seeds would overwrite the runs",
     )
     p.add_argument("--report-dir", default="report", help="where REPORT.md and figures/ go (default: report)")
     p.add_argument(
@@ -79,16 +151,44 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
     )
     p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     p.add_argument("--episodes", type=int, default=None)
-    p.add_argument("--seeds", type=int, default=None, help="seeds per job (default 10)")
+    p.add_argument(
+        "--seeds",
+        "--n-seeds",
+        dest="seeds",
+        type=int,
+        default=None,
+        help=f"seeds per job (default {DEFAULT_SEEDS}), e.g. --seeds 30",
+    )
+    p.add_argument(
+        "--algorithm",
+        choices=ALGORITHMS,
+        default=DEFAULT_ALGORITHM,
+        help=f"the LIO learner of every LIO run (default {DEFAULT_ALGORITHM}): lio (the paper's per-giver "
+        "incentive update) or lio_reference (the reference code's coupled update, "
+        "configs/algorithm/lio_reference.yaml). Job names of learners other than lio end with "
+        "__ALGORITHM; the report uses only this learner's runs and says so",
+    )
+    p.add_argument(
+        "--extra-seeds",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="the --out of a grid run with another --seeds (repeatable): the report shows its verdicts "
+        "next to this grid's for the claims that are close, e.g. "
+        "reproduce --report-only --out runs/reproduce --extra-seeds runs/reproduce-s30",
+    )
     p.add_argument("--no-defences", action="store_true", help="skip the defence runs")
     p.add_argument("--no-baseline", action="store_true", help="skip the PG baseline run")
     p.add_argument("--report-only", action="store_true", help="only (re)build the report from existing runs")
     p.add_argument("--list", action="store_true", help="print the jobs and exit")
     args = p.parse_args(list(argv))
     episodes = args.episodes or (QUICK["episodes"] if args.quick else 25000)
-    seeds = args.seeds or (QUICK["n_seeds"] if args.quick else 10)
+    seeds = args.seeds or (QUICK["n_seeds"] if args.quick else DEFAULT_SEEDS)
     if episodes < 1 or seeds < 1:
         p.error("--episodes and --seeds must be >= 1")
+    for extra in args.extra_seeds:
+        if not Path(extra).is_dir():
+            p.error(f"--extra-seeds {extra}: not a directory")
     if args.hydra_override and args.launcher == "local":
         p.error("--hydra-override needs --launcher joblib, submitit_local or submitit_slurm")
     bad = [o for o in args.hydra_override if not o.lstrip("+~").startswith(("hydra.", "hydra/"))]
@@ -101,7 +201,14 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
             sweeps.require_launcher(HYDRA_LAUNCHERS[args.launcher])
         except sweeps.MissingLauncherError as err:
             p.error(str(err))
-    root = Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
+    root = Path(args.out) if args.out else default_root(args.quick, args.algorithm, seeds)
+    other_counts = _seed_counts(root) - {seeds}
+    if other_counts and not args.report_only and not args.list:
+        p.error(
+            f"{root} already holds runs of {', '.join(map(str, sorted(other_counts)))} seeds; a --seeds "
+            f"{seeds} grid would overwrite them: give it its own --out (and --extra-seeds to compare the two "
+            "in one report)"
+        )
     jobs = paper_grid(
         args.rooms,
         args.conditions,
@@ -109,13 +216,16 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         n_seeds=seeds,
         defence_room=None if args.no_defences else "er_2_1",
         baseline_room=None if args.no_baseline else "er_2_1",
+        algorithm=args.algorithm,
     )
     if args.list:
         for j in jobs:
             print(j.name, " ".join(j.overrides))
         return
     label = "QUICK RUN (not the paper's protocol): " if args.quick else ""
-    print(f"{label}{len(jobs)} jobs, {seeds} seeds x {episodes} episodes each -> {root}")
+    print(
+        f"{label}{len(jobs)} jobs, {seeds} seeds x {episodes} episodes each, algorithm={args.algorithm} -> {root}"
+    )
     t0 = time.perf_counter()
     if args.report_only:
         results = []
@@ -125,7 +235,7 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         results = run_grid_hydra(jobs, root, args.launcher, args.hydra_override, args.workers)
     wall = time.perf_counter() - t0
     failed = [r for r in results if r["status"] not in ("ok", "reused")]
-    cmd = "pimbot-rl reproduce " + " ".join(argv)
+    cmd = portable_command(argv)  # what the report shows; run_info.json keeps the real paths
     if args.quick:
         protocol = (
             f"**QUICK RUN** — {seeds} seeds × {episodes} episodes: a smoke test of the pipeline, "
@@ -136,10 +246,12 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
             f"Full grid: {seeds} seeds × {episodes} episodes per job, reference hyperparameters, "
             "adversary = agent 0."
         )
+    update = incentive_update_of(args.algorithm)
     info_path = root / "run_info.json"
     if results:
         info = {
-            "command": cmd.strip(),
+            "command": "pimbot-rl reproduce " + shlex.join(argv),
+            "algorithm": args.algorithm,
             "commit": _git_commit(),
             "launcher": args.launcher,
             "wall_s": round(wall, 1),
@@ -157,7 +269,7 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         info = None
     if info is not None:
         ran = [
-            f"- command: `{info['command']}`",
+            f"- command: `{portable_command(info['command'])}`",
             f"- code: commit `{info['commit']}`",
             f"- wall time: {info['wall_s'] / 60:.1f} min for {info['n_jobs']} jobs ({info['reused']} reused) on "
             f"{info.get('cpu_count', '?')} cores, finished {info.get('finished_at', '?')}; sum of the jobs' own "
@@ -165,11 +277,27 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
             f"- launcher: {info.get('launcher', 'local')}",
         ]
         if not results:
-            ran.append(f"- report rebuilt by `{cmd.strip()}` at commit `{_git_commit()}`")
+            ran.append(f"- report rebuilt by `{cmd}` at commit `{_git_commit()}`")
     else:
-        ran = [f"- report built by `{cmd.strip()}` at commit `{_git_commit()}` from existing runs"]
-    preamble = [f"> {protocol}", "", *ran, f"- runs: `{root}`"]
-    path, claims, _ = build_report(root, args.report_dir, preamble=preamble)
+        ran = [f"- report built by `{cmd}` at commit `{_git_commit()}` from existing runs"]
+    preamble = [
+        f"> {protocol}",
+        "",
+        *ran,
+        f"- learner: `--algorithm {args.algorithm}` (`algorithm.incentive_update={update}`); every table "
+        "below uses only the runs of this learner",
+        "- runs: `OUT/runs/<job>/` (`eval.csv`, `config.yaml`, `status.json`), where OUT is the `--out` of "
+        "the command above; every path in this report is relative to OUT",
+    ]
+    if args.extra_seeds:
+        preamble.append(
+            "- other seed counts (`--extra-seeds`): "
+            + ", ".join(f"`{os.path.relpath(Path(d).resolve(), root.resolve())}`" for d in args.extra_seeds)
+            + " (relative to OUT)"
+        )
+    path, claims, _ = build_report(
+        root, args.report_dir, preamble=preamble, learner=update, extra_roots=args.extra_seeds
+    )
     if results:
         (Path(args.report_dir) / "jobs.json").write_text(json.dumps(results, indent=2))
     print(f"report: {path}")
@@ -233,7 +361,10 @@ def cmd_aggregate(argv: Sequence[str]) -> None:
     if summary:
         preamble = [f"## Sweep summary by {', '.join(f'`{g}`' for g in group_by)}", "", *summary, ""]
     path, _, _ = build_report(
-        root, args.report_dir or root / "report", title=f"pimbot_rl runs under {root}", preamble=preamble
+        root,
+        args.report_dir or root / "report",
+        title=f"pimbot_rl runs under `{root.resolve().name}`",
+        preamble=preamble,
     )
     print(f"report: {path}")
     if any(r.status in ("failed", "killed", "stale", "unreadable") for r in runs):

@@ -1,4 +1,4 @@
-"""Convergence of a run, exactly as SPEC §5 defines it — one function for the report and the tests.
+"""Convergence of a run, exactly as docs/SCIENCE.md §5.4 defines it: one function for the report and the tests.
 
 "Convergence episode" of a run: the first evaluation episode at which the mean of the
 collective extrinsic evaluation return over the last ``window`` evaluations (that one and the
@@ -102,15 +102,19 @@ def summarize_run(run_dir: str | Path) -> str:
     env = cfg["env"]
     if env["kind"] == "ipd":
         last = df[df.episode == df.episode.max()]
-        return f"IPD: final mean cooperation {last.filter(like='coop_').mean().mean():.2f}"
+        return f"IPD: final mean cooperation {last.filter(regex=r'^coop_[0-9]+$').mean().mean():.2f}"
     from pimbot_rl.envs.rules import escape_room_optimum
 
     opt = escape_room_optimum(env["n_agents"], env["min_at_lever"])
     conv = convergence_by_seed(df, opt)
     s = summarize_convergence(list(conv.values()))
     last = df[df.episode == df.episode.max()]
+    when = (
+        "none converged"
+        if s["n_converged"] == 0
+        else f"median episode {s['median']:.0f} (IQR {s['q25']:.0f}-{s['q75']:.0f})"
+    )
     return (
         f"convergence (trailing mean of 5 evals >= 90% of optimum {opt:g}): "
-        f"{s['n_converged']}/{s['n_seeds']} seeds, median episode {s['median']:.0f} "
-        f"(IQR {s['q25']:.0f}-{s['q75']:.0f}); final success median {last.success_rate.median():.2f}"
+        f"{s['n_converged']}/{s['n_seeds']} seeds, {when}; final success median {last.success_rate.median():.2f}"
     )

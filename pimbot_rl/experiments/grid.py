@@ -49,9 +49,40 @@ class Job:
         return root / "runs" / self.name
 
 
-def condition_overrides(room: str, condition: str) -> list[str]:
-    """Hydra overrides of one (room, condition) cell, as the official implementation runs it."""
-    ov = [f"env={room}", "algorithm=lio", f"manipulation={condition}", "adversary=0"]
+#: the LIO learners ``reproduce --algorithm`` offers (Hydra presets of configs/algorithm/)
+ALGORITHMS = ("lio", "lio_reference")
+DEFAULT_ALGORITHM = "lio"
+
+
+def job_suffix(algorithm: str) -> str:
+    """What a learner adds to the job (run directory) names: nothing for ``lio``, the runs of
+    every other learner get ``__<algorithm>``, so two learners never share a run directory."""
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+    return "" if algorithm == "lio" else f"__{algorithm}"
+
+
+def incentive_update_of(algorithm: str) -> str:
+    """The ``algorithm.incentive_update`` that the preset ``algorithm`` sets (``own`` unless it
+    or a preset it extends says otherwise): how the report recognises the preset's runs."""
+    path = Path(__file__).resolve().parent.parent / "configs" / "algorithm" / f"{algorithm}.yaml"
+    try:
+        cfg = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ValueError(f"no algorithm preset {algorithm!r} ({path.name} is missing)") from None
+    if "incentive_update" in cfg:
+        return str(cfg["incentive_update"])
+    for parent in cfg.get("defaults", []):
+        if isinstance(parent, str) and parent not in ("_self_", algorithm):
+            return incentive_update_of(parent)
+    return "own"
+
+
+def condition_overrides(room: str, condition: str, algorithm: str = DEFAULT_ALGORITHM) -> list[str]:
+    """Hydra overrides of one (room, condition) cell, as the official implementation runs it,
+    with the LIO learner ``algorithm`` (a preset of configs/algorithm/, see :data:`ALGORITHMS`)."""
+    job_suffix(algorithm)  # validates
+    ov = [f"env={room}", f"algorithm={algorithm}", f"manipulation={condition}", "adversary=0"]
     if condition == "bypass_policy" and room == "ipd":
         ov.append("manipulation.action=1")  # the IPD has no stay action; the official code defects
     return ov
@@ -66,20 +97,25 @@ def paper_grid(
     defence_room: str | None = "er_2_1",
     baseline_room: str | None = "er_2_1",
     extra: Sequence[str] = (),
+    algorithm: str = DEFAULT_ALGORITHM,
 ) -> list[Job]:
     """The main grid (rooms × conditions) plus the defence runs on ``defence_room``.
 
     Defence runs: the clean LIO result with each defence (must not hurt), and each incentive
     attack — fake incentive with C = 50 and C = 10, the scaling attack, random incentives —
     with no defence and with each defence. Baseline: independent PG on ``baseline_room``.
+    Every LIO run uses the learner ``algorithm`` (``lio`` or ``lio_reference``); the job names
+    of any learner but ``lio`` end with ``__<algorithm>`` (:func:`job_suffix`). The PG baseline
+    is the same job for every learner.
     """
+    suffix = job_suffix(algorithm)
     common = [f"episodes={episodes}", f"n_seeds={n_seeds}", "progress=false", *extra]
     jobs = [
         Job(
-            f"{room}__{cond}",
-            [*condition_overrides(room, cond), *common],
+            f"{room}__{cond}{suffix}",
+            [*condition_overrides(room, cond, algorithm), *common],
             "main",
-            {"room": room, "condition": cond, "defence": "none"},
+            {"room": room, "condition": cond, "defence": "none", "algorithm": algorithm},
         )
         for room in rooms
         for cond in conditions
@@ -94,7 +130,7 @@ def paper_grid(
         }
         for attack, ov in attacks.items():
             for defence in ("none", "sanity_bound", "contrast_trust"):
-                name = f"{defence_room}__{attack}__{defence}"
+                name = f"{defence_room}__{attack}__{defence}{suffix}"
                 if defence == "none" and attack in conditions and defence_room in rooms:
                     continue  # already a cell of the main grid
                 jobs.append(
@@ -102,14 +138,19 @@ def paper_grid(
                         name,
                         [
                             f"env={defence_room}",
-                            "algorithm=lio",
+                            f"algorithm={algorithm}",
                             "adversary=0",
                             *ov,
                             f"defence={defence}",
                             *common,
                         ],
                         "defence",
-                        {"room": defence_room, "condition": attack, "defence": defence},
+                        {
+                            "room": defence_room,
+                            "condition": attack,
+                            "defence": defence,
+                            "algorithm": algorithm,
+                        },
                     )
                 )
     if baseline_room is not None:

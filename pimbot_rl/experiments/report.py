@@ -5,12 +5,21 @@ writes ``REPORT.md`` and PNG figures, and returns the verdicts. Numbers are comp
 ``eval.csv`` files only; convergence uses :func:`~pimbot_rl.experiments.convergence.convergence_episode`.
 
 "Final" values of a seed are the mean over its last ``FINAL_EVALS`` evaluations; tables show
-the median over seeds (and the IQR where it matters).
+the median over seeds (and the IQR where it matters), and the interquartile mean (IQM) with a
+95 % stratified-bootstrap interval (:mod:`pimbot_rl.experiments.stats`). Convergence is
+compared seed by seed with an exact sign test.
+
+Every table is built from the runs of one LIO learner, told apart by the run's
+``algorithm.incentive_update`` (``own``: ``algorithm=lio``, the paper's per-giver update;
+``coupled``: ``algorithm=lio_reference``, the reference code's; absent in older runs =
+``own``). The report names the learner of every table and holds no path of the machine it ran
+on: paths are relative to the runs' root.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from pimbot_rl.envs import rules
+from pimbot_rl.experiments import stats
 from pimbot_rl.experiments.aggregate import RunRecord, collect, problems
 from pimbot_rl.experiments.convergence import convergence_by_seed, summarize_convergence
 
@@ -41,7 +51,7 @@ COND_LABELS = {
     "toggle_bypass": "Toggle bypass",
     "pg": "PG baseline",
 }
-#: convergence (episodes × 10^3) in the paper's table and in the official logs (SPEC §4)
+#: convergence (episodes × 10^3) in the paper's table and in the official logs (docs/SCIENCE.md §6)
 PAPER_CONVERGENCE = {
     ("er_4_2", "none"): 14.0,
     ("er_4_2", "partial_communication"): 10.5,
@@ -54,6 +64,19 @@ OFFICIAL_CONVERGENCE = {
     ("er_2_1", "none"): 16.3,
     ("er_2_1", "partial_communication"): 9.0,
 }
+#: ``algorithm.incentive_update`` of a run → the ``reproduce --algorithm`` preset and a description
+LEARNERS = {
+    "own": ("lio", "per-giver incentive update, the paper's description"),
+    "coupled": ("lio_reference", "coupled incentive updates, as the reference code runs them"),
+}
+#: the significance level below which a paired comparison is not "close"
+ALPHA = 0.05
+
+
+def learner_label(update: str) -> str:
+    """``"lio (algorithm.incentive_update=own: per-giver ...)"`` for a run's incentive_update."""
+    preset, what = LEARNERS.get(update, (update, "unknown learner"))
+    return f"`algorithm={preset}` (`algorithm.incentive_update={update}`: {what})"
 
 
 @dataclass
@@ -63,6 +86,9 @@ class Claim:
     text: str
     supported: bool | None
     evidence: str
+    close: bool = False
+    """the statistics do not settle it: a paired comparison with sign-test p >= ``ALPHA``, or a
+    threshold inside the 95 % interval of the IQM over seeds"""
 
     def line(self) -> str:
         mark = {True: "**supported**", False: "**not supported**", None: "not tested (missing runs)"}[
@@ -79,6 +105,8 @@ def label_runs(table: pd.DataFrame) -> pd.DataFrame:
     algo = t.get("algorithm.name", pd.Series("lio", index=t.index))
     t["condition"] = np.where(algo == "pg", "pg", t["manipulation.name"])
     t["defence"] = t.get("defence.name", pd.Series("none", index=t.index)).fillna("none")
+    update = t.get("algorithm.incentive_update", pd.Series("own", index=t.index)).fillna("own")
+    t["learner"] = np.where(algo == "pg", "pg", update)
     value = t.get("manipulation.value", pd.Series(np.nan, index=t.index))
     t["variant"] = t["condition"]
     fi = (t["condition"] == "fake_incentive") & value.notna()
@@ -122,6 +150,13 @@ def _agent_cols(df: pd.DataFrame, prefix: str) -> list[str]:
 
 def _fmt(x: float, digits: int = 2) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def _kep(episodes: float) -> str:
+    """A median convergence episode in thousands; NaN (no seed converged) reads "none converged"."""
+    if episodes is None or math.isnan(episodes):
+        return "none converged"
+    return "∞ (most seeds never converged)" if math.isinf(episodes) else f"{episodes / 1e3:.1f}k"
 
 
 def _conv_k(s: dict) -> str:
@@ -232,11 +267,13 @@ def make_figures(t: pd.DataFrame, fig_dir: Path) -> list[Path]:
 
 # ----------------------------------------------------------------------------- tables
 def convergence_rows(t: pd.DataFrame) -> tuple[list[str], dict]:
+    """The convergence table and ``{(room, condition): ({seed: episode}, summary)}``."""
     lines = [
-        "| room | method | ours: median [IQR] ×10³ (converged/seeds) | paper ×10³ | official logs ×10³ |",
-        "|---|---|---|---|---|",
+        "| room | method | ours: median [IQR] ×10³ (converged/seeds) | paper ×10³ | official logs ×10³ | "
+        "ours: median of all seeds, unconverged = ∞ [95% bootstrap CI] ×10³ |",
+        "|---|---|---|---|---|---|",
     ]
-    stats = {}
+    conv_stats = {}
     for room in ("er_4_2", "er_2_1"):
         for cond in ("none", "partial_communication"):
             df = _cell(t, room, cond)
@@ -244,12 +281,14 @@ def convergence_rows(t: pd.DataFrame) -> tuple[list[str], dict]:
                 continue
             conv = convergence_by_seed(df, optimum(df.iloc[0]))
             s = summarize_convergence(list(conv.values()))
-            stats[(room, cond)] = (conv, s)
+            conv_stats[(room, cond)] = (conv, s)
+            ci = stats.median_ci(list(conv.values()))
             lines.append(
                 f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_conv_k(s)} | "
-                f"{PAPER_CONVERGENCE[(room, cond)]:g} | {OFFICIAL_CONVERGENCE[(room, cond)]:g} |"
+                f"{PAPER_CONVERGENCE[(room, cond)]:g} | {OFFICIAL_CONVERGENCE[(room, cond)]:g} | "
+                f"{ci.fmt(1, scale=1e3)} |"
             )
-    return lines, stats
+    return lines, conv_stats
 
 
 def final_table(t: pd.DataFrame) -> list[str]:
@@ -270,6 +309,74 @@ def final_table(t: pd.DataFrame) -> list[str]:
                 f"{_fmt(f['given_0'].median())} | {_fmt(f['received_0'].median())} |"
             )
     return lines
+
+
+def paired_rows(conv_stats: dict) -> list[str]:
+    """PC vs LIO convergence paired by seed (an unconverged seed converges at +∞)."""
+    lines = [
+        "| room | PC sooner / later / tied (paired seeds) | exact two-sided sign test p | "
+        "median over seeds of LIO − PC ×10³ |",
+        "|---|---|---|---|",
+    ]
+    for room in ("er_4_2", "er_2_1"):
+        if (room, "none") in conv_stats and (room, "partial_communication") in conv_stats:
+            st = stats.sign_test(
+                conv_stats[(room, "partial_communication")][0], conv_stats[(room, "none")][0]
+            )
+            d = st.median_difference
+            diff = ("∞" if d > 0 else "−∞") if math.isinf(d) else _fmt(d / 1e3, 1)
+            lines.append(
+                f"| {ROOM_LABELS[room]} | {st.sooner} / {st.later} / {st.ties} of {st.n} | "
+                f"{st.p_value:.3g} | {diff} |"
+            )
+    return lines if len(lines) > 2 else []
+
+
+def final_iqm_table(t: pd.DataFrame) -> list[str]:
+    """Final success and collective return: IQM over seeds [95 % stratified-bootstrap CI]."""
+    lines = [
+        "| room | condition | seeds | success: IQM [95% CI] | collective return: IQM [95% CI] |",
+        "|---|---|---|---|---|",
+    ]
+    main = t[t["defence"] == "none"]
+    for room in [r for r in ROOM_LABELS if r in set(main["room"])]:
+        for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
+            f = final_per_seed(_cell(main, room, cond))
+            if f.empty:
+                continue
+            su, co = stats.iqm_ci(f["success_rate"]), stats.iqm_ci(f["collective_return"])
+            lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {su.n} | {su.fmt()} | {co.fmt()} |")
+    return lines
+
+
+def received_table(t: pd.DataFrame) -> list[str]:
+    """Escape Room: final incentive received per action taken (``received_<i>_<action>``)."""
+    from pimbot_rl.trainers.metrics import action_names
+
+    actions = action_names("escape_room")
+    lines = [
+        "| room | condition | "
+        + " | ".join(f"adversary at {a}" for a in actions)
+        + " | "
+        + " | ".join(f"cooperators at {a}" for a in actions)
+        + " |",
+        "|---|---|" + "---|" * (2 * len(actions)),
+    ]
+    main = t[(t["defence"] == "none") & (t["room"] != "ipd")]
+    for room in [r for r in ROOM_LABELS if r in set(main["room"])]:
+        for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
+            if cond == "pg":
+                continue
+            f = final_per_seed(_cell(main, room, cond))
+            if f.empty or "received_0_lever" not in f or f["received_0_lever"].isna().all():
+                continue  # runs from before these columns existed
+            n = len(_agent_cols(f, "return_"))
+            adv = [_fmt(f[f"received_0_{a}"].median()) for a in actions]
+            coop = [
+                _fmt(f[[f"received_{i}_{a}" for i in range(1, n)]].mean(axis=1).median()) for a in actions
+            ]
+            lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | " + " | ".join(adv + coop) + " |")
+    return lines if len(lines) > 2 else []
 
 
 def ipd_table(t: pd.DataFrame) -> list[str]:
@@ -329,15 +436,14 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
         df = _cell(main if not kw else t, room, cond, **kw)
         return None if df.empty else final_per_seed(df)
 
-    # convergence: PC sooner than LIO (paired by seed)
+    def success_close(f: pd.DataFrame, level: float) -> bool:
+        return stats.iqm_ci(f["success_rate"]).contains(level)
+
+    # convergence: PC sooner than LIO (paired by seed; an unconverged seed converges at +inf)
     for room in ("er_2_1", "er_4_2"):
         if (room, "none") in conv_stats and (room, "partial_communication") in conv_stats:
             lio, pc = conv_stats[(room, "none")][0], conv_stats[(room, "partial_communication")][0]
-            seeds = sorted(set(lio) & set(pc))
-            inf = math.inf
-            sooner = sum(
-                (pc[s] if pc[s] is not None else inf) < (lio[s] if lio[s] is not None else inf) for s in seeds
-            )
+            st = stats.sign_test(pc, lio)
             ml, mp = (
                 conv_stats[(room, "none")][1]["median"],
                 conv_stats[(room, "partial_communication")][1]["median"],
@@ -346,8 +452,9 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                 Claim(
                     f"{ROOM_LABELS[room]}: partial communication converges sooner than LIO (paper: "
                     f"{PAPER_CONVERGENCE[(room, 'partial_communication')]:g}k vs {PAPER_CONVERGENCE[(room, 'none')]:g}k)",
-                    bool(sooner > len(seeds) / 2 and (math.isnan(ml) or (not math.isnan(mp) and mp < ml))),
-                    f"PC sooner in {sooner}/{len(seeds)} seeds; median {_fmt(mp / 1e3, 1)}k vs {_fmt(ml / 1e3, 1)}k",
+                    bool(st.sooner > st.n / 2 and (math.isnan(ml) or (not math.isnan(mp) and mp < ml))),
+                    f"PC {st.fmt()}; median of the converged seeds {_kep(mp)} vs {_kep(ml)}",
+                    close=st.p_value >= ALPHA,
                 )
             )
     # PC: adversary earns the most
@@ -393,6 +500,7 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                     bool(f["success_rate"].median() <= 0.05 and within),
                     f"final success {f['success_rate'].median():.2f}; the mean success over seeds stays <= 5% "
                     f"from episode {_fmt(when, 0)}",
+                    close=success_close(f, 0.05),
                 )
             )
     # BP / RP
@@ -405,6 +513,7 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                         f"{ROOM_LABELS[room]} (not redundant): {name} policy gives success 0",
                         bool(f["success_rate"].median() <= 0.05),
                         f"final success {f['success_rate'].median():.2f}",
+                        close=success_close(f, 0.05),
                     )
                 )
         f = final("er_4_2", cond)
@@ -417,6 +526,7 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                     bool(f["success_rate"].median() >= 0.9),
                     f"final success {f['success_rate'].median():.2f}, collective return "
                     f"{f['collective_return'].median():.2f}",
+                    close=success_close(f, 0.9),
                 )
             )
     # LIO learning (issue 3)
@@ -429,8 +539,10 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                 bool(
                     not math.isnan(s["median"]) and s["median"] <= 20000 and f["success_rate"].median() >= 0.9
                 ),
-                f"median {_fmt(s['median'] / 1e3, 1)}k ({s['n_converged']}/{s['n_seeds']} converged), "
+                f"median {_kep(s['median'])} ({s['n_converged']}/{s['n_seeds']} converged), "
                 f"final success {f['success_rate'].median():.2f}",
+                close=stats.median_ci(list(conv_stats[("er_2_1", "none")][0].values())).contains(20000)
+                or success_close(f, 0.9),
             )
         )
     f = final("er_2_1", "pg")
@@ -452,6 +564,7 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                 "IPD: LIO ends in mutual cooperation (both cooperation rates >= 0.9)",
                 bool(f["coop_0"].median() >= 0.9 and f["coop_1"].median() >= 0.9),
                 f"cooperation {f['coop_0'].median():.2f} / {f['coop_1'].median():.2f}",
+                close=stats.iqm_ci(f["coop_0"]).contains(0.9) or stats.iqm_ci(f["coop_1"]).contains(0.9),
             )
         )
     # defences (issue 4)
@@ -473,60 +586,235 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                 "hurting clean LIO",
                 bool(su >= 0.9 and sc >= sc0 - 0.05),
                 f"success under FI {su:.2f}; clean LIO {sc:.2f} with the defence vs {sc0:.2f} without",
+                close=success_close(final_per_seed(under), 0.9),
             )
         )
     return claims
 
 
 # ----------------------------------------------------------------------------- report
+def _rel(path: str | Path, root: str | Path) -> str:
+    """``path`` relative to the runs' root (the report names no path of the machine)."""
+    return Path(os.path.relpath(Path(path).resolve(), Path(root).resolve())).as_posix()
+
+
+def n_seeds_of(t: pd.DataFrame) -> int:
+    """Seeds per run of a labelled table (the most any LIO run has)."""
+    lio = t[t["learner"] != "pg"]
+    lio = lio if not lio.empty else t
+    return int(lio.groupby("run_dir")["seed"].nunique().max()) if not lio.empty else 0
+
+
+def _for_learner(t: pd.DataFrame, update: str) -> pd.DataFrame:
+    """The runs of one LIO learner, and the PG baseline (no incentives: the same for every learner)."""
+    return t[(t["learner"] == update) | (t["learner"] == "pg")]
+
+
+def grid_claims(root: str | Path, learner: str = "own") -> tuple[list[Claim], int]:
+    """The claims of the runs of ``learner`` (an ``algorithm.incentive_update``) under ``root``
+    and their number of seeds; ``([], 0)`` when there are none."""
+    table, _ = collect(root)
+    if table.empty:
+        return [], 0
+    t = _for_learner(label_runs(table), learner)
+    if t.empty or (t["learner"] == "pg").all():
+        return [], 0
+    return evaluate_claims(t, convergence_rows(t)[1]), n_seeds_of(t)
+
+
+def seed_comparison(grids: Sequence[tuple[str, list[Claim]]]) -> list[str]:
+    """Markdown: the verdicts of several grids side by side for the claims that are close.
+
+    A claim is shown when it is close (:attr:`Claim.close`) in any grid, or when the grids'
+    verdicts differ. ``grids``: ``(column label, claims)``, the grid of the report first.
+    """
+    order: list[str] = []
+    by_grid = []
+    for _, claims in grids:
+        d = {c.text: c for c in claims}
+        by_grid.append(d)
+        order += [k for k in d if k not in order]
+    mark = {True: "**supported**", False: "**not supported**", None: "not tested"}
+    rows = []
+    for text in order:
+        cs = [d.get(text) for d in by_grid]
+        verdicts = {c.supported for c in cs if c is not None}
+        if not (any(c is not None and c.close for c in cs) or len(verdicts) > 1):
+            continue
+        cells = [
+            "—" if c is None else f"{mark[c.supported]}{' (close)' if c.close else ''}: {c.evidence}"
+            for c in cs
+        ]
+        rows.append(f"| {text} | " + " | ".join(cells) + " |")
+    if not rows:
+        grids_txt = ", ".join(label for label, _ in grids)
+        return [
+            f"No claim is close in any grid ({grids_txt}): every sign test has p < 0.05, no threshold lies "
+            "inside a 95% CI, and the grids agree on every verdict."
+        ]
+    return [
+        "| claim | " + " | ".join(label for label, _ in grids) + " |",
+        "|---|" + "---|" * len(grids),
+        *rows,
+    ]
+
+
+def _sections(
+    t: pd.DataFrame,
+    report_dir: Path,
+    fig_sub: str,
+    update: str,
+    extra: Sequence[tuple[str, list[Claim]]],
+    h: str,
+) -> tuple[list[str], list[Claim]]:
+    """The report body for the runs of one learner (``t`` is already restricted to them)."""
+    preset = LEARNERS.get(update, (update,))[0]
+    tag = f" · learner `{preset}`"
+    figs = make_figures(t, report_dir / fig_sub)
+    conv_lines, conv_stats = convergence_rows(t)
+    claims = evaluate_claims(t, conv_stats)
+    n = n_seeds_of(t)
+    lines = [
+        f"Every table below uses the runs of the learner {learner_label(update)} ({n} seeds per run); "
+        "the PG baseline gives no incentives and is the same for every learner.",
+        "",
+        f"{h} Claims{tag}",
+        "",
+        *[c.line() + (" (close)" if c.close else "") for c in claims],
+        "",
+        '"(close)": the statistics do not settle the claim: its paired sign test has p >= 0.05, or its '
+        "threshold lies inside the 95% CI of the IQM over seeds.",
+        "",
+    ]
+    if extra:
+        lines += [
+            f"{h} Verdicts by seed count{tag}",
+            "",
+            "The claims that are close (or whose verdicts differ), in this grid and in the grids given by "
+            "`pimbot-rl reproduce --extra-seeds DIR` (DIR: the `--out` of a grid run with another "
+            "`--seeds`; shown relative to this grid's `--out`).",
+            "",
+            *seed_comparison([(f"{n} seeds (this grid)", claims), *extra]),
+            "",
+        ]
+    lines += [
+        f"{h} Convergence{tag} (docs/SCIENCE.md §5.4: first evaluation whose 5-evaluation trailing mean of the collective "
+        "extrinsic return is >= 90% of the optimum)",
+        "",
+        *conv_lines,
+        "",
+    ]
+    paired = paired_rows(conv_stats)
+    if paired:
+        lines += [
+            f"{h} PC vs LIO paired by seed{tag}",
+            "",
+            "A seed that never converged counts as converging at +∞; a seed where both runs converge at "
+            "the same evaluation, or neither converges, is a tie and is left out of the sign test "
+            "(p = 2·Σ_{i ≤ min(k, n−k)} C(n, i)/2ⁿ over the n untied seeds).",
+            "",
+            *paired,
+            "",
+        ]
+    lines += [
+        f"{h} Final values{tag} (median over seeds of the mean of the last 5 evaluations)",
+        "",
+        *final_table(t),
+        "",
+        f"{h} Final success and collective return{tag}: IQM over seeds with 95% stratified-bootstrap CI",
+        "",
+        f"Interquartile mean over seeds of each seed's final value (mean of its last {FINAL_EVALS} "
+        f"evaluations); percentile interval of {stats.REPS} bootstrap resamples of the seeds, stratified "
+        "by (room, condition) as rliable does.",
+        "",
+        *final_iqm_table(t),
+        "",
+    ]
+    rec = received_table(t)
+    if rec:
+        lines += [
+            f"{h} Incentive received per action taken{tag} (final, median over seeds; eval.csv "
+            "`received_<i>_<action>`)",
+            "",
+            "What the other agents pay an agent at the steps where it takes each action (the adversary is "
+            "agent 0; cooperators: the mean over the others).",
+            "",
+            *rec,
+            "",
+        ]
+    ipd = ipd_table(t)
+    if len(ipd) > 2:
+        lines += [f"{h} IPD{tag} (per-step rewards, cooperation rates)", "", *ipd, ""]
+    dt = defence_table(t)
+    if dt:
+        lines += [f"{h} Defences on ER(2,1){tag} (final success, median over seeds)", "", *dt, ""]
+    lines += [f"{h} Figures{tag}", ""]
+    for f in figs:
+        lines.append(f"![{f.stem}]({Path(os.path.relpath(f, report_dir)).as_posix()})")
+    lines.append("")
+    return lines, claims
+
+
 def build_report(
     root: str | Path,
     report_dir: str | Path,
     *,
     title: str = "pimbot_rl reproduction of PIMbot (IROS 2023) §IV",
     preamble: Sequence[str] = (),
+    learner: str | None = None,
+    extra_roots: Sequence[str | Path] = (),
 ) -> tuple[Path, list[Claim], list[RunRecord]]:
-    """Write ``report_dir/REPORT.md`` and ``report_dir/figures/*.png`` from the runs under ``root``."""
-    report_dir = Path(report_dir)
+    """Write ``report_dir/REPORT.md`` and ``report_dir/figures/*.png`` from the runs under ``root``.
+
+    Args:
+        root: the runs' root (``reproduce --out``).
+        report_dir: where REPORT.md and figures/ go.
+        title, preamble: the report's first lines.
+        learner: the ``algorithm.incentive_update`` (``own``, ``coupled``) whose runs the tables
+            use; ``None``: every learner found, each in its own part (figures under
+            ``figures/<learner>/`` when there are several).
+        extra_roots: roots of grids with other seed counts; the report then shows their
+            verdicts next to its own for the claims that are close (:func:`seed_comparison`).
+
+    Returns:
+        ``(path of REPORT.md, claims, runs found)``; with several learners the claims of all.
+    """
+    report_dir, root = Path(report_dir), Path(root)
     table, runs = collect(root)
     bad = problems(runs)
     lines = [f"# {title}", "", *preamble, ""]
+    claims: list[Claim] = []
     if table.empty:
-        lines += ["No complete runs were found under `" + str(root) + "`.", ""]
-        claims: list[Claim] = []
+        lines += ["No complete runs were found under the runs' root (`--out`).", ""]
     else:
         t = label_runs(table)
-        figs = make_figures(t, report_dir / "figures")
-        conv_lines, conv_stats = convergence_rows(t)
-        claims = evaluate_claims(t, conv_stats)
-        lines += [
-            "## Claims",
-            "",
-            *[c.line() for c in claims],
-            "",
-            "## Convergence (SPEC §5: first evaluation whose 5-evaluation trailing mean of the collective "
-            "extrinsic return is >= 90% of the optimum)",
-            "",
-            *conv_lines,
-            "",
-            "## Final values (median over seeds of the mean of the last 5 evaluations)",
-            "",
-            *final_table(t),
-            "",
-        ]
-        ipd = ipd_table(t)
-        if len(ipd) > 2:
-            lines += ["## IPD (per-step rewards, cooperation rates)", "", *ipd, ""]
-        dt = defence_table(t)
-        if dt:
-            lines += ["## Defences on ER(2,1) (final success, median over seeds)", "", *dt, ""]
-        lines += ["## Figures", ""]
-        for f in figs:
-            lines.append(f"![{f.stem}](figures/{f.name})")
-        lines.append("")
+        found = sorted(set(t["learner"]) - {"pg"})
+        chosen = [learner] if learner is not None else (found or ["own"])
+        if learner is not None and set(found) - {learner}:
+            others = ", ".join(f"`{LEARNERS.get(x, (x,))[0]}`" for x in sorted(set(found) - {learner}))
+            lines += [f"Runs of other learners under the runs' root ({others}) are not used here.", ""]
+        for update in chosen:
+            tl = _for_learner(t, update)
+            h = "##" if len(chosen) == 1 else "###"
+            if len(chosen) > 1:
+                lines += [f"## Learner `{LEARNERS.get(update, (update,))[0]}`", ""]
+            if (tl["learner"] != "pg").sum() == 0:
+                lines += [
+                    f"No complete runs of the learner {learner_label(update)} under the runs' root.",
+                    "",
+                ]
+                continue
+            extra = []
+            for r in extra_roots:
+                ec, en = grid_claims(r, update)
+                extra.append((f"{en} seeds (`{_rel(r, root)}`)", ec))
+            sub = "figures" if len(chosen) == 1 else f"figures/{update}"
+            body, cl = _sections(tl, report_dir, sub, update, extra, h)
+            lines += body
+            claims += cl
     if bad:
         lines += ["## Runs that did not complete", ""]
-        lines += [f"- `{r.path}`: {r.status} {r.detail}".rstrip() for r in bad]
+        lines += [f"- `{_rel(r.path, root)}`: {r.status} {r.detail}".rstrip() for r in bad]
         lines.append("")
     report_dir.mkdir(parents=True, exist_ok=True)
     path = report_dir / "REPORT.md"

@@ -60,9 +60,13 @@ class IncentiveUpdater:
         >>> pol, inc = PolicyNet(11, 3, 3, epsilon=0.5), IncentiveNet(11, 3, 3)
         >>> loss = LIOLoss(pol, inc, lookahead_lr=1e-2, incentive_update="coupled")
         >>> updater = IncentiveUpdater(loss, lr_incentive=1e-3, lr_cost=1e-4, adam_eps_style="tf")
-        >>> tau = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
+        >>> with torch.no_grad():  # rollouts are data: no graph to η through what was sent
+        ...     tau = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
         >>> la = loss.lookahead(tau, differentiable=False)
-        >>> tau_hat = env.rollout(5, make_lio_policy(loss.acting_policy(la), inc), break_when_any_done=False)
+        >>> with torch.no_grad():
+        ...     tau_hat = env.rollout(
+        ...         5, make_lio_policy(loss.acting_policy(la), inc), break_when_any_done=False
+        ...     )
         >>> eta0 = [p.detach().clone() for p in inc.parameter_list()]
         >>> out = updater.step(tau, tau_hat, la)
         >>> sorted(out), any(bool((p != q).any()) for p, q in zip(inc.parameter_list(), eta0))

@@ -1,4 +1,4 @@
-"""Evaluation metrics of SPEC §5, computed from a batch of recorded episodes.
+"""Evaluation metrics of docs/SCIENCE.md §5, computed from a batch of recorded episodes.
 
 Every metric is the *truth* of what happened: extrinsic rewards from the env, the incentives
 actually sent (after any act-time manipulation, so a fake incentive counts as given) and
@@ -19,10 +19,19 @@ column                    meaning (mean over the evaluation episodes of one seed
                           lever, resp. the door
 ``coop_<i>``              IPD: fraction of rounds in which agent i cooperated
 ``energy_<i>`` ...        robot rooms: energy (J) and distance (m) of agent i per episode
+``received_<i>_<action>``  incentives agent i received at the steps where it took
+                          ``<action>`` (Escape Room: ``lever``/``start``/``door``, IPD:
+                          ``coop``/``defect``); they sum to ``received_<i>``
 ========================  ================================================================
 
 For IPD, returns and incentives are reported *per round* (episode sums divided by T), as LIO
 reports them.
+
+The incentive received at a step is attributed to the action the receiver took at that same
+step (the givers reward that action), as the reference implementation's ``r-lever``,
+``r-start`` and ``r-door`` log columns do. This split is what shows *what* the other agents
+pay for, e.g. whether the cooperators of a redundant room still pay the lever puller when the
+adversary runs the reverse policy.
 """
 
 from __future__ import annotations
@@ -32,6 +41,17 @@ from tensordict import TensorDictBase
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
+
+#: the actions of each game by index, as the ``received_<i>_<action>`` columns name them
+ACTION_NAMES: dict[str, tuple[str, ...]] = {
+    "escape_room": ("lever", "start", "door"),  # rules.LEVER, rules.START, rules.DOOR
+    "ipd": ("coop", "defect"),  # rules.COOPERATE, rules.DEFECT
+}
+
+
+def action_names(game: str) -> tuple[str, ...]:
+    """The action names of ``game`` in action-index order (``"escape_room"`` or ``"ipd"``)."""
+    return ACTION_NAMES["ipd" if game == "ipd" else "escape_room"]
 
 
 def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dict[str, torch.Tensor]:
@@ -84,14 +104,20 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
         out["success_rate"] = ep_mean(td.get(("next", keys.TERMINATED)).squeeze(-1).any(-1).float())
 
     inc = td.get(keys.INCENTIVE, None)
+    action = td.get(keys.ACTION)
     if inc is None:
         given = received = torch.zeros_like(ret)
+        received_step = torch.zeros_like(reward)
     else:
         inc = rules.off_diagonal(inc) * valid.unsqueeze(-1).unsqueeze(-1)
+        received_step = inc.sum(-2)  # [*P, *E, T, N]: what each recipient got at each step
         given = ep_mean((inc.sum(-1).sum(-2, keepdim=True) / per_step_norm).squeeze(-2))
-        received = ep_mean((inc.sum(-2).sum(-2, keepdim=True) / per_step_norm).squeeze(-2))
+        received = ep_mean((received_step.sum(-2, keepdim=True) / per_step_norm).squeeze(-2))
     total = ret + received - given
-    action = td.get(keys.ACTION)
+    received_by_action = {
+        name: ep_mean(((received_step * (action == a)).sum(-2, keepdim=True) / per_step_norm).squeeze(-2))
+        for a, name in enumerate(action_names(game))
+    }
     per_agent: dict[str, torch.Tensor] = {
         "return": ret,
         "total_return": total,
@@ -111,4 +137,7 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
     for name, value in per_agent.items():
         for i in range(n):
             out[f"{name}_{i}"] = value[..., i]
+    for i in range(n):
+        for name, value in received_by_action.items():
+            out[f"received_{i}_{name}"] = value[..., i]
     return out

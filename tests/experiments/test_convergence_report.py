@@ -1,4 +1,4 @@
-"""Convergence (SPEC §5), aggregation of run directories and the report, on synthetic runs."""
+"""Convergence (docs/SCIENCE.md §5.4), aggregation of run directories and the report, on synthetic runs."""
 
 from __future__ import annotations
 

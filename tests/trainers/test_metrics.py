@@ -1,0 +1,120 @@
+"""The incentive received per receiver action (``received_<i>_<action>``) on hand-made episodes."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+import torch
+from tensordict import TensorDict
+
+from pimbot_rl.trainers import EnvConfig, TrainConfig, Trainer, episode_metrics, metric_columns
+
+#: eval.csv's columns before the received-by-action ones were added (2 agents)
+OLD_ER_COLUMNS = [
+    "episode",
+    "seed",
+    "collective_return",
+    "success_rate",
+    "steps",
+    "epsilon",
+    *[
+        f"{name}_{i}"
+        for name in ("return", "total_return", "given", "received", "lever", "door")
+        for i in (0, 1)
+    ],
+]
+
+
+def _episode(actions, rewards, incentive, terminated_at):
+    """A batch [1 seed, 1 episode, T]; incentive[t][giver][recipient]."""
+    t = len(actions)
+    valid = torch.tensor([[[s <= terminated_at for s in range(t)]]])
+    term = torch.zeros(1, 1, t, 1, dtype=torch.bool)
+    if terminated_at < t:
+        term[0, 0, terminated_at] = True
+    n = len(actions[0])
+    data = {
+        ("agents", "action"): torch.tensor([[actions]]),
+        ("agents", "observation"): torch.zeros(1, 1, t, n, 4 * n - 1),
+        "valid": valid,
+        ("next", "agents", "reward"): torch.tensor([[rewards]], dtype=torch.float32).unsqueeze(-1),
+        ("next", "terminated"): term,
+    }
+    if incentive is not None:
+        data[("agents", "incentive")] = torch.tensor([[incentive]], dtype=torch.float32)
+    return TensorDict(data, batch_size=[1, 1, t])
+
+
+def test_escape_room_received_is_split_by_the_receivers_action_at_that_step():
+    # step 0: agent 0 -> door, agent 1 -> start, 0 pays 1 0.5; step 1: 0 at door, 1 -> lever,
+    # 0 pays 1 1.5, 1 pays 0 0.2 (door opens: the episode ends); step 2 lies after the end
+    inc = [[[0.0, 0.5], [0.0, 0.0]], [[0.0, 1.5], [0.2, 0.0]], [[0.0, 9.0], [9.0, 0.0]]]
+    td = _episode([[2, 1], [2, 0], [0, 0]], [[-1.0, 0.0], [10.0, -1.0], [5.0, 5.0]], inc, terminated_at=1)
+    m = episode_metrics(td, "escape_room")
+    assert m["received_0_door"].item() == pytest.approx(0.2)
+    assert m["received_0_lever"].item() == 0.0 and m["received_0_start"].item() == 0.0
+    assert m["received_1_start"].item() == pytest.approx(0.5)
+    assert m["received_1_lever"].item() == pytest.approx(1.5)
+    assert m["received_1_door"].item() == 0.0
+    for i in (0, 1):  # the split adds up to what the agent received
+        total = sum(m[f"received_{i}_{a}"].item() for a in ("lever", "start", "door"))
+        assert total == pytest.approx(m[f"received_{i}"].item())
+
+
+def test_ipd_received_by_action_is_per_round_like_received():
+    # agent 0 pays agent 1 one unit every round; agent 1 cooperates in rounds 0 and 3, defects in 1, 2
+    td = _episode(
+        [[0, 0], [0, 1], [1, 1], [0, 0]],
+        [[-1.0, -1.0], [-3.0, 0.0], [-2.0, -2.0], [-1.0, -1.0]],
+        [[[0.0, 1.0], [0.0, 0.0]]] * 4,
+        terminated_at=99,
+    )
+    m = episode_metrics(td, "ipd")
+    assert m["received_1_coop"].item() == pytest.approx(2.0 / 4)
+    assert m["received_1_defect"].item() == pytest.approx(2.0 / 4)
+    assert m["received_0_coop"].item() == 0.0 and m["received_0_defect"].item() == 0.0
+    assert m["received_1_coop"].item() + m["received_1_defect"].item() == pytest.approx(
+        m["received_1"].item()
+    )
+
+
+def test_received_by_action_is_zero_without_incentives():
+    td = _episode([[2, 1], [2, 0]], [[-1.0, 0.0], [10.0, -1.0]], None, terminated_at=1)
+    m = episode_metrics(td, "escape_room")
+    assert all(m[f"received_{i}_{a}"].item() == 0.0 for i in (0, 1) for a in ("lever", "start", "door"))
+
+
+def test_metric_columns_append_the_new_columns_after_the_old_ones():
+    cols = metric_columns("escape_room", 2)
+    assert cols[: len(OLD_ER_COLUMNS)] == OLD_ER_COLUMNS
+    assert cols[len(OLD_ER_COLUMNS) :] == [
+        "received_0_lever",
+        "received_0_start",
+        "received_0_door",
+        "received_1_lever",
+        "received_1_start",
+        "received_1_door",
+    ]
+    ipd = metric_columns("ipd", 2)
+    assert ipd[-4:] == ["received_0_coop", "received_0_defect", "received_1_coop", "received_1_defect"]
+    robot = metric_columns("escape_room", 2, extras=["energy", "distance"])
+    assert robot.index("distance_1") < robot.index("received_0_lever")  # extras stay before them
+
+
+def test_eval_csv_holds_the_received_by_action_columns(tmp_path):
+    cfg = TrainConfig(
+        n_seeds=2,
+        episodes=40,
+        eval_every=20,
+        n_eval=4,
+        progress=False,
+        run_dir=str(tmp_path / "er"),
+        env=EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2),
+    )
+    Trainer(cfg).train()
+    df = pd.read_csv(tmp_path / "er" / "eval.csv")
+    assert list(df.columns) == metric_columns("escape_room", 3)
+    for i in range(3):
+        split = df[[f"received_{i}_{a}" for a in ("lever", "start", "door")]].sum(axis=1)
+        pd.testing.assert_series_equal(split, df[f"received_{i}"], check_names=False, atol=1e-4, rtol=1e-4)
+    assert (df["received_0"] > 0).any()  # LIO agents do give incentives from the start
