@@ -173,9 +173,12 @@ def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
     status = read_status(run_dir)
     if not status or status.get("status") != "complete":
         return False
+    from pimbot_rl.trainers.config import TrainConfig
+
     try:
-        saved = yaml.safe_load((run_dir / "config.yaml").read_text())
-    except (FileNotFoundError, yaml.YAMLError):
+        # through the dataclasses: a run saved before a field existed holds that field's default
+        saved = TrainConfig.from_dict(yaml.safe_load((run_dir / "config.yaml").read_text()) or {}).to_dict()
+    except (FileNotFoundError, yaml.YAMLError, ValueError, TypeError):
         return False
     wanted = compose_config([*overrides, f"run_dir={run_dir}"]).to_dict()
     for k in ("progress", "resume", "overwrite", "threads", "logger", "run_dir"):
