@@ -170,7 +170,9 @@ class EvalCSV:
         path: the CSV file.
         columns: column names (the header).
         resume_episode: when resuming, keep only rows with ``episode <= resume_episode`` (and
-            drop a torn last line); ``None`` starts a new file.
+            drop a torn last line); ``None`` starts a new file. A resumed file whose header is
+            a prefix of ``columns`` (a run started by a version with fewer metrics) keeps its
+            header, so upgrading never breaks a resume.
     """
 
     def __init__(self, path: str | os.PathLike, columns: Sequence[str], resume_episode: int | None = None):
@@ -188,7 +190,11 @@ class EvalCSV:
             atomic_write_text(self.path, ",".join(self.columns) + "\n")
             return
         lines = text.split("\n")
-        if lines[0].split(",") != self.columns:
+        saved = lines[0].split(",")
+        if len(saved) < len(self.columns) and self.columns[: len(saved)] == saved:
+            # written by a version that had fewer (trailing) columns: the run keeps its header
+            self.columns = saved
+        if saved != self.columns:
             raise CheckpointError(
                 f"{self.path} has columns {lines[0]!r}, expected {self.columns}; "
                 "it belongs to a different configuration"

@@ -118,3 +118,23 @@ def test_eval_csv_holds_the_received_by_action_columns(tmp_path):
         split = df[[f"received_{i}_{a}" for a in ("lever", "start", "door")]].sum(axis=1)
         pd.testing.assert_series_equal(split, df[f"received_{i}"], check_names=False, atol=1e-4, rtol=1e-4)
     assert (df["received_0"] > 0).any()  # LIO agents do give incentives from the start
+
+
+def test_resuming_a_run_written_with_fewer_columns_keeps_its_header(tmp_path):
+    """A run started before new eval.csv columns existed still resumes (and keeps its header)."""
+    from pimbot_rl.trainers.io import CheckpointError, EvalCSV
+
+    path = tmp_path / "eval.csv"
+    old = EvalCSV(path, ["episode", "seed", "collective_return"])
+    old.append(
+        [
+            {"episode": 10, "seed": 0, "collective_return": 1.0},
+            {"episode": 20, "seed": 0, "collective_return": 2.0},
+        ]
+    )
+    new = EvalCSV(path, ["episode", "seed", "collective_return", "received_0_lever"], resume_episode=10)
+    assert new.columns == ["episode", "seed", "collective_return"]
+    new.append([{"episode": 20, "seed": 0, "collective_return": 3.0, "received_0_lever": 0.5}])
+    assert path.read_text().splitlines() == ["episode,seed,collective_return", "10,0,1.0", "20,0,3.0"]
+    with pytest.raises(CheckpointError, match="different configuration"):
+        EvalCSV(path, ["episode", "seed", "success_rate"], resume_episode=10)
