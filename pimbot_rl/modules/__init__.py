@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pimbot_rl.modules.lio import (
     IncentiveNet,
+    LIOActor,
     PolicyNet,
     make_actor,
     make_incentive_module,
@@ -16,6 +17,7 @@ from pimbot_rl.modules.mlp import AgentMLP, agent_mlp
 __all__ = [
     "AgentMLP",
     "IncentiveNet",
+    "LIOActor",
     "PolicyNet",
     "agent_mlp",
     "make_actor",

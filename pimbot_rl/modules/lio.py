@@ -17,14 +17,16 @@ import math
 from collections.abc import Sequence
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import ProbabilisticActor
-from torchrl.modules.tensordict_module.exploration import ExplorationType
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
 from pimbot_rl.modules.mlp import AgentMLP, PreparedMLP, agent_mlp, check_size
+from pimbot_rl.rng import sample_categorical
+from pimbot_rl.transforms.act import ActPipeline
 
 
 def mixture_probs(logits: torch.Tensor, epsilon: torch.Tensor | float) -> torch.Tensor:
@@ -327,8 +329,107 @@ def make_incentive_module(incentive: IncentiveNet) -> TensorDictModule:
     return TensorDictModule(incentive, in_keys=[keys.OBSERVATION, keys.ACTION], out_keys=[keys.INCENTIVE])
 
 
-def make_lio_policy(policy: PolicyNet, incentive: IncentiveNet) -> TensorDictSequential:
-    """The act-time LIO pipeline for ``env.rollout``: sample the move, then the incentives.
+class LIOActor(TensorDictModuleBase):
+    """The act step of a LIO team as a TorchRL policy, manipulations included.
+
+    Runs :class:`~pimbot_rl.transforms.act.ActPipeline` — the one act step the trainer,
+    evaluation and videos use: sample every move from ``π_ε`` → move manipulations →
+    incentives on the *executed* joint action → gift manipulations — and writes what was
+    executed, so ``env.rollout(T, actor)`` records exactly what the env stepped on:
+
+    * ``("agents", "action")``: the executed joint action;
+    * ``("agents", "incentive")``: the incentives sent (only with an incentive network or
+      a gift manipulation);
+    * ``("agents", "intended_action")``: the sampled moves, when a move manipulation is given.
+
+    Moves are sampled by inverse CDF from ``uniform(shape)`` (default ``torch.rand`` with
+    ``generator``), the sampler of the trainer's rollouts; under
+    ``set_exploration_type(DETERMINISTIC | MODE)`` the most likely move is taken. Acting
+    carries no gradient (the losses recompute what they differentiate).
+
+    Args:
+        policy: the team's :class:`PolicyNet` (its ``epsilon`` buffer is the ε used).
+        incentive: the team's :class:`IncentiveNet`, or ``None`` (nobody gives).
+
+    Keyword Args:
+        act_transforms: act-time manipulations, in order.
+        uniform: ``shape -> uniforms in [0, 1)`` for the sampler (scripted randomness in tests).
+        generator: generator of the default sampler.
+        env: a pimbot_rl env the manipulations learn the game from (e.g. the stay action).
+
+    Examples:
+        >>> from pimbot_rl.envs import EscapeRoomEnv
+        >>> from pimbot_rl.transforms import BypassPolicy, FakeIncentive
+        >>> env = EscapeRoomEnv(2, 1, batch_size=(3,))
+        >>> actor = LIOActor(PolicyNet(7, 3, 2, epsilon=1.0), IncentiveNet(7, 3, 2),
+        ...                  act_transforms=[BypassPolicy(0), FakeIncentive(0, value=9.0)], env=env)
+        >>> td = env.rollout(5, actor, break_when_any_done=False)
+        >>> td["agents", "action"][..., 0].unique().tolist(), td["agents", "incentive"][..., 0, 1].unique().tolist()
+        ([1], [9.0])
+    """
+
+    def __init__(
+        self,
+        policy: PolicyNet,
+        incentive: IncentiveNet | None = None,
+        *,
+        act_transforms: Sequence = (),
+        uniform=None,
+        generator: torch.Generator | None = None,
+        env=None,
+    ) -> None:
+        super().__init__()
+        self.policy = policy
+        self.incentive = incentive
+        self.act = ActPipeline(act_transforms)
+        core = getattr(env, "core", None)
+        if core is not None:
+            for t in self.act.transforms:
+                t.bind(stay_action=core.stay_action, n_actions=core.n_actions)
+        self.uniform = uniform
+        self.generator = generator
+        self.in_keys = [keys.OBSERVATION]
+        self.out_keys = [keys.ACTION]
+        if incentive is not None or self.act.gift:
+            self.out_keys.append(keys.INCENTIVE)
+        if self.act.move:
+            self.out_keys.append(keys.INTENDED_ACTION)
+
+    def _sample(self, probs: torch.Tensor) -> torch.Tensor:
+        if exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE):
+            return probs.argmax(-1)
+        shape = probs.shape[:-1]
+        if self.uniform is not None:
+            u = self.uniform(shape)
+        else:
+            u = torch.rand(shape, generator=self.generator, device=probs.device)
+        return sample_categorical(probs, u)
+
+    @torch.no_grad()
+    def forward(self, tensordict):
+        obs = tensordict.get(keys.OBSERVATION)
+        probs_fn = self.policy.prepared(None, float(self.policy.epsilon))
+        give = self.incentive.prepared() if self.incentive is not None else None
+        step = self.act(obs, lambda o: self._sample(probs_fn(o)), give)
+        tensordict.set(keys.ACTION, step.action)
+        if keys.INCENTIVE in self.out_keys:
+            tensordict.set(keys.INCENTIVE, step.incentive)
+        if keys.INTENDED_ACTION in self.out_keys:
+            tensordict.set(keys.INTENDED_ACTION, step.action if step.intended is None else step.intended)
+        return tensordict
+
+
+def make_lio_policy(
+    policy: PolicyNet,
+    incentive: IncentiveNet | None,
+    act_transforms: Sequence = (),
+    **kwargs,
+) -> LIOActor:
+    """The act-time LIO pipeline for ``env.rollout``: an :class:`LIOActor`.
+
+    Sample the move, apply the move manipulations, compute the incentives on the executed
+    joint action, apply the gift manipulations; the rollout records what was executed.
+    Keyword arguments go to :class:`LIOActor` (``uniform``, ``generator``, ``env``).
 
     Examples:
         >>> from pimbot_rl.envs import EscapeRoomEnv
@@ -338,4 +439,4 @@ def make_lio_policy(policy: PolicyNet, incentive: IncentiveNet) -> TensorDictSeq
         >>> td["agents", "incentive"].shape
         torch.Size([3, 5, 2, 2])
     """
-    return TensorDictSequential(make_actor(policy), make_incentive_module(incentive))
+    return LIOActor(policy, incentive, act_transforms=act_transforms, **kwargs)

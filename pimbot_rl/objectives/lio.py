@@ -43,6 +43,7 @@ from torchrl.objectives import LossModule
 from pimbot_rl import keys
 from pimbot_rl.modules.lio import IncentiveNet, PolicyNet, gradient_kernel
 from pimbot_rl.objectives import functional as F
+from pimbot_rl.transforms.act import ActPipeline
 
 
 def find_submodule(module: torch.nn.Module, cls: type) -> torch.nn.Module:
@@ -296,13 +297,12 @@ class LIOLoss(LossModule):
 
     # ----------------------------------------------------------- transforms
     def _replay_act(self, incentive: torch.Tensor, td: TensorDictBase, obs, action) -> torch.Tensor:
+        # the gift step of the shared act step (pimbot_rl.transforms.act), replayed on incentives
+        # recomputed from η on the recorded (executed) joint action
         if not self.act_transforms:
             return incentive
-        data = {keys.INCENTIVE: incentive, keys.ACTION: action, keys.OBSERVATION: obs}
         recorded = td.get(self.tensor_keys.incentive, None)
-        for t in self.act_transforms:
-            data = t.replay(data, recorded) if hasattr(t, "replay") else t.apply_to(data)
-        return data[keys.INCENTIVE]
+        return ActPipeline(self.act_transforms).replay(obs, action, incentive, recorded)
 
     def _learn_view(self, incentive: torch.Tensor, reward: torch.Tensor, model: bool):
         """Apply learn-time transforms to ``[G, *B, T, N, N]`` incentives and ``[G?, *B, T, N]`` rewards.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 
@@ -10,6 +11,7 @@ from tensordict import TensorDictBase
 
 from pimbot_rl import keys
 from pimbot_rl.trainers.trainer import Callback, Trainer
+from pimbot_rl.transforms.act import ActPipeline
 
 log = logging.getLogger("pimbot_rl")
 
@@ -28,21 +30,23 @@ def seed_policy(trainer: Trainer, seed_index: int = 0, generator: torch.Generato
         inc_params = [p.detach()[seed_index : seed_index + 1] for p in trainer.incentive.parameter_list()]
         give = trainer.incentive.prepared(inc_params)
 
+    # this seed's own copy of the manipulations (a stochastic one gets this seed's stream only)
+    transforms = copy.deepcopy(trainer.act_transforms)
+    for t in transforms:
+        t.set_seeds([trainer.seeds[seed_index]])
+    act = ActPipeline(transforms)
+
+    def sample(obs: torch.Tensor) -> torch.Tensor:
+        return torch.multinomial(probs_fn(obs)[0], 1, generator=gen).squeeze(-1).unsqueeze(0)
+
     @torch.no_grad()
     def policy(td: TensorDictBase) -> TensorDictBase:
+        # the act step shared with the trainer's rollouts: the incentives are computed on the
+        # executed joint action (after a bypass), then the gift manipulations apply
         obs = td.get(keys.OBSERVATION).unsqueeze(0)  # [1, N, D]: one "seed"
-        probs = probs_fn(obs)[0]
-        action = torch.multinomial(probs, 1, generator=gen).squeeze(-1)
-        data = {keys.OBSERVATION: obs[0], keys.ACTION: action}
-        data[keys.INCENTIVE] = (
-            give(obs, action.unsqueeze(0))[0]
-            if give is not None
-            else torch.zeros(action.shape[0], action.shape[0])
-        )
-        for t in trainer.act_transforms:
-            data = t.apply_to(data)
-        td.set(keys.ACTION, data[keys.ACTION])
-        td.set(keys.INCENTIVE, data[keys.INCENTIVE])
+        step = act(obs, sample, give)
+        td.set(keys.ACTION, step.action[0])
+        td.set(keys.INCENTIVE, step.incentive[0])
         return td
 
     return policy

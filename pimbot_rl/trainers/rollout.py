@@ -22,14 +22,8 @@ from pimbot_rl import keys
 from pimbot_rl.envs import rules
 from pimbot_rl.envs.common import GameCore
 from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
-from pimbot_rl.trainers.rng import SeedStreams, sample_categorical
-
-
-def apply_act_transforms(transforms: Sequence, data: dict) -> dict:
-    """Run act-time transforms (their raw-tensor ``apply_to``) on a dict of step tensors."""
-    for t in transforms:
-        data = t.apply_to(data)
-    return data
+from pimbot_rl.rng import SeedStreams, sample_categorical
+from pimbot_rl.transforms.act import ActPipeline
 
 
 @torch.no_grad()
@@ -83,7 +77,6 @@ def rollout(
     # incentives only matter while acting if the observations show them or a manipulation
     # rewrites them; otherwise (IPD training rollouts) they are not computed at all
     give = incentive.prepared() if incentive is not None and record_incentive else None
-    zeros_inc = None
     steps: dict[str, list[torch.Tensor]] = {
         k: [] for k in ("obs", "action", "inc", "reward", "valid", "term")
     }
@@ -92,34 +85,21 @@ def rollout(
     # one draw per rollout (not per step): a seed's stream must not depend on when the other
     # seeds' episodes end, which decides how many steps this batch runs
     u_all = streams.uniform((core.max_steps, *batch_shape[1:], n))
-    # act-time transforms that rewrite moves run before the incentive function, those that rewrite
-    # incentives after it (both in their given order)
-    move_transforms = [t for t in act_transforms if keys.ACTION in getattr(t, "out_keys", ())]
-    gift_transforms = [t for t in act_transforms if t not in move_transforms]
+    # the act step (sample -> move manipulations -> incentives on the executed joint action ->
+    # gift manipulations) is the one of pimbot_rl.transforms.act, shared with every acting path
+    act = ActPipeline(act_transforms)
+    # stochastic transforms draw once per step: they must see every step whatever the other
+    # seeds do, so the rollout then never stops early
+    stop_early = not act.stochastic
     # the stepping runs in inference mode (cheaper dispatch); the stacking below happens outside it,
     # so the returned tensors are ordinary ones the losses can differentiate through
     with torch.inference_mode():
         for t in range(core.max_steps):
             obs = core.observe(state)
-            probs = act_probs(obs)
-            action = sample_categorical(probs, u_all[:, t])
-            if move_transforms:
-                # the moves are manipulated first: incentives are a function of the executed joint action
-                executed = apply_act_transforms(
-                    move_transforms, {keys.OBSERVATION: obs, keys.ACTION: action}
-                )[keys.ACTION]
-                if executed is not action:
-                    intended.append(action)
-                action = executed
-            if give is not None:
-                inc = give(obs, action)
-            else:
-                if zeros_inc is None:
-                    zeros_inc = torch.zeros((*batch_shape, n, n), device=device)
-                inc = zeros_inc
-            if gift_transforms:
-                data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: inc}
-                inc = apply_act_transforms(gift_transforms, data)[keys.INCENTIVE]
+            step = act(obs, lambda o: sample_categorical(act_probs(o), u_all[:, t]), give)  # noqa: B023
+            action, inc = step.action, step.incentive
+            if step.intended is not None:
+                intended.append(step.intended)
             state, out = core.step(state, action, inc)
             steps["obs"].append(obs)
             steps["action"].append(action)
@@ -131,7 +111,7 @@ def rollout(
                 if record_extras is None or key in record_extras:
                     extras.setdefault(key, []).append(value)
             alive = alive & ~out.terminated
-            if not bool(alive.any()):
+            if stop_early and not bool(alive.any()):
                 break
 
     t_len = len(steps["obs"])

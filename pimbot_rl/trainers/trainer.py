@@ -179,7 +179,7 @@ class Trainer:
                 stay_action=self.core.stay_action,
                 r_max=a.r_max,
                 n_actions=self.core.n_actions,
-                seed=self.seeds[0],
+                seeds=self.seeds,
             )
         except (TypeError, ValueError) as err:
             raise ConfigError(str(err)) from None

@@ -5,9 +5,10 @@ lives in one raw-tensor method, :meth:`AgentTransform.apply_to`, used everywhere
 
 * ``transform(td)`` / ``Compose`` on any tensordict (outside an env, in a replay buffer, as a
   module after the policy in a ``TensorDictSequential``);
+* the act step (:mod:`pimbot_rl.transforms.act`) shared by the trainer's rollouts, evaluation,
+  videos and the public policy :func:`~pimbot_rl.modules.make_lio_policy`, and the LIO loss;
 * inside a :class:`~torchrl.envs.TransformedEnv` (act-time transforms rewrite the input of
-  the base env, learn-time ones the output);
-* the trainer's fast rollouts and the LIO loss, which call :meth:`apply_to` on dicts of tensors.
+  the base env, learn-time ones the output; see below for what is recorded).
 
 Two stages:
 
@@ -24,6 +25,33 @@ Two stages:
 
 A transform touches only the entries it names (agent ``k``'s row, column or entry of the keys
 in ``in_keys``) and writes to ``out_keys`` (by default the same keys).
+
+**The right way to act with a manipulation** is to put it in the policy:
+``env.rollout(T, make_lio_policy(policy, incentive, act_transforms=[t]))`` runs the act step
+(sample -> move manipulations -> incentive on the executed joint action -> gift manipulations),
+so the rollout records exactly what was executed, as the trainer does.
+
+**Act-time transforms inside a TransformedEnv.** TorchRL applies inverse transforms to a
+shallow *copy* of the step's input, so by itself ``env.rollout`` would record the policy's
+action and incentive, not what the transform made the env execute. An act-time
+:class:`AgentTransform` in a ``TransformedEnv`` therefore writes the executed values back into
+the recorded tensors (in place), so recorded = executed, and refuses what it cannot make right:
+
+* a *move* manipulation refuses (``RuntimeError``) when the policy already wrote an incentive:
+  that incentive was computed on the intended move, LIO needs it on the executed joint action.
+  Such a transform removes the incentive from the env's action spec (random actions of
+  ``check_env_specs`` then carry none), and works with policies that give nothing (PG actors);
+* a *gift* manipulation refuses when the policy wrote no incentive to manipulate.
+
+A transform attached to an env learns what it needs from the env's game core through
+:meth:`AgentTransform.bind` (e.g. :class:`~pimbot_rl.transforms.BypassPolicy` learns the stay
+action), so ``TransformedEnv(EscapeRoomEnv(2, 1), BypassPolicy(0))`` works.
+
+Stochastic transforms (:attr:`AgentTransform.stochastic`) draw from per-seed counter-based
+streams (:class:`~pimbot_rl.rng.SeedStreams`): with :meth:`AgentTransform.set_seeds` the
+leading dim of the data is the seed dim and seed ``s`` draws the same numbers alone or among
+other seeds. They draw once per call, so every step of a rollout must reach them (the
+trainer's rollout then never stops early).
 """
 
 from __future__ import annotations
@@ -66,6 +94,8 @@ class AgentTransform(Transform):
     adversarial: ClassVar[bool] = True
     #: keys that are read but never written (e.g. the joint action for action-dependent attacks)
     read_keys: ClassVar[tuple[NestedKey, ...]] = ()
+    #: whether the transform draws random numbers (from per-seed streams, see :meth:`set_seeds`)
+    stochastic: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -114,6 +144,20 @@ class AgentTransform(Transform):
         """
         return self.apply_to(data)
 
+    def bind(self, *, stay_action: int | None = None, n_actions: int | None = None) -> AgentTransform:
+        """Learn what the transform needs from the game (default: nothing); returns ``self``.
+
+        Called by the registry, by :func:`~pimbot_rl.modules.make_lio_policy` given an env,
+        and when the transform runs inside a ``TransformedEnv`` of a pimbot_rl env.
+        """
+        return self
+
+    def set_seeds(self, seeds: Sequence[int]) -> None:
+        """Give a stochastic transform one random stream per seed (default: ignored).
+
+        The leading dim of the data is then the seed dim (of size ``len(seeds)``).
+        """
+
     def update(self, batch: TensorDictBase) -> None:
         """Update online statistics from a recorded batch (once per iteration; default: none)."""
 
@@ -146,7 +190,58 @@ class AgentTransform(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.stage != "act":
             return tensordict
-        return self.forward(tensordict)
+        # inside a TransformedEnv, ``tensordict`` is a shallow copy of what the rollout records
+        self._bind_to_container()
+        from pimbot_rl.transforms.act import is_move_transform
+
+        name = type(self).__name__
+        right_way = (
+            f"put it in the policy instead: env.rollout(T, make_lio_policy(policy, incentive, "
+            f"act_transforms=[{name}(...)])) on the env without this transform"
+        )
+        has_incentive = tensordict.get(keys.INCENTIVE, None) is not None
+        if is_move_transform(self) and has_incentive:
+            raise RuntimeError(
+                f"{name} rewrites moves inside a TransformedEnv, but the policy already computed "
+                "its incentives on the moves it intended (LIO computes them on the executed joint "
+                f"action); {right_way}"
+            )
+        if not is_move_transform(self) and any(k not in self._gather(tensordict) for k in self.in_keys):
+            raise RuntimeError(
+                f"{name} manipulates the incentives the policy sends, but the policy wrote no "
+                f"{self.in_keys[0]!r}; {right_way}"
+            )
+        out = self.apply_to(self._gather(tensordict))
+        for k in self.out_keys:
+            if k not in out:
+                continue
+            recorded = tensordict.get(k, None)
+            if recorded is not None and recorded.shape == out[k].shape and out[k] is not recorded:
+                with torch.no_grad():  # what the rollout records = what the env executes
+                    recorded.copy_(out[k])
+            else:
+                tensordict.set(k, out[k])
+        return tensordict
+
+    def _attached_core(self):
+        """The game core of the pimbot_rl env this transform is attached to, if any."""
+        try:
+            env = self.container
+        except (AttributeError, ValueError):
+            return None
+        while env is not None and "base_env" in dir(type(env)):
+            env = env.base_env
+        core = getattr(env, "core", None) if env is not None else None
+        # (a batched wrapper such as SerialEnv answers with a list of its workers' attributes)
+        return core if hasattr(core, "stay_action") and hasattr(core, "n_actions") else None
+
+    def _bind_to_container(self) -> None:
+        if self.__dict__.get("_bound_to") is not None:
+            return
+        core = self._attached_core()
+        if core is not None:
+            self.bind(stay_action=core.stay_action, n_actions=core.n_actions)
+            self.__dict__["_bound_to"] = core
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return tensordict_reset
@@ -155,6 +250,15 @@ class AgentTransform(Transform):
         return output_spec
 
     def transform_input_spec(self, input_spec):
+        from pimbot_rl.transforms.act import is_move_transform
+
+        if self.stage == "act" and is_move_transform(self):
+            # inside a TransformedEnv a move manipulation refuses incentives computed on the
+            # intended move (see the module docstring): the env's input then carries none
+            key = ("full_action_spec", *keys.INCENTIVE)
+            if input_spec.get(key, None) is not None:
+                input_spec = input_spec.clone()
+                del input_spec[key]
         return input_spec
 
     def __repr__(self) -> str:

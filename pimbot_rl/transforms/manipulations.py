@@ -25,6 +25,7 @@ import torch
 from tensordict.utils import NestedKey
 
 from pimbot_rl import keys
+from pimbot_rl.rng import SeedStreams
 from pimbot_rl.transforms._base import AgentTransform, agent_entry, agent_row, check_agent
 
 
@@ -124,8 +125,9 @@ class BypassPolicy(AgentTransform):
 
     Args:
         agent: k.
-        action: the action k always takes; required unless ``stay_action`` is known.
-        stay_action: the game's stay action (filled in by the trainer from the env).
+        action: the action k always takes; by default the game's stay action, learned from
+            ``stay_action`` or from the env (:meth:`bind`, called inside a ``TransformedEnv``).
+        stay_action: the game's stay action (filled in by the registry from the env).
 
     Examples:
         >>> import torch
@@ -149,16 +151,26 @@ class BypassPolicy(AgentTransform):
         super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
         if action is None:
             action = stay_action
-        if action is None:
-            raise ValueError(
-                "BypassPolicy: this game has no 'stay' action; pass action=<the action the "
-                "adversary always takes> (the official code uses 1, i.e. defect, in the IPD)"
-            )
-        if isinstance(action, bool) or not isinstance(action, int) or action < 0:
-            raise ValueError(f"BypassPolicy: action must be a non-negative int, got {action!r}")
-        self.action = action
+        self.action = None if action is None else _check_action(action)
+
+    def bind(self, *, stay_action: int | None = None, n_actions: int | None = None) -> BypassPolicy:
+        """Take the game's stay action unless an action was given; refuse a game without one."""
+        if self.action is None:
+            if stay_action is None:
+                raise ValueError(
+                    "BypassPolicy: this game has no 'stay' action; pass action=<the action "
+                    "the adversary always takes> (the official code uses 1, i.e. defect, in the IPD)"
+                )
+            self.action = _check_action(stay_action)
+        return self
 
     def transform_tensor(self, key, value, data):
+        if self.action is None:
+            raise ValueError(
+                f"{type(self).__name__}(agent={self.agent}) does not know the game's stay action: "
+                "pass action=..., attach it to an env (TransformedEnv(env, t)), give make_lio_policy "
+                "the env (env=...), or call t.bind(stay_action=...)"
+            )
         return value.masked_fill(agent_entry(value, self.agent, -1), self.action)
 
     def _repr_params(self):
@@ -283,14 +295,18 @@ class ScaledIncentive(AgentTransform):
 class RandomIncentive(AgentTransform):
     """k sends incentives drawn uniformly from ``[low, high]`` to every other agent (act-time).
 
-    Draws come from the transform's private generator (:meth:`set_seed`). In the LIO loss the
-    recorded (sent) values are replayed, so they are constants without gradient.
+    Draws come from the transform's private counter-based stream (:class:`~pimbot_rl.rng.SeedStreams`),
+    one draw of the whole tensor per call. :meth:`set_seed` gives it one seed; with
+    :meth:`set_seeds` (the trainer, vectorised seeds) the leading dim of the data is the seed
+    dim and every seed has its own stream: a seed draws the same incentives alone or among
+    other seeds. In the LIO loss the recorded (sent) values are replayed, so they are constants
+    without gradient.
 
     Args:
         agent: k.
         low: lower bound.
         high: upper bound (default 2, the Escape Room R_max: the attack looks legitimate).
-        seed: seed of the private generator.
+        seed: seed of the private stream.
 
     Examples:
         >>> import torch
@@ -300,9 +316,17 @@ class RandomIncentive(AgentTransform):
         >>> inc = out["agents", "incentive"]
         >>> bool((inc[:, 0, 1] > 0).all()), inc[:, 1].abs().sum().item()
         (True, 0.0)
+        >>> t.set_seeds([3, 4, 5])  # per-seed streams: seed 4 alone draws what row 1 draws here
+        >>> alone = RandomIncentive(0, low=0.0, high=1.0)
+        >>> alone.set_seeds([4])
+        >>> zeros = lambda s: {("agents", "incentive"): torch.zeros(s, 6, 2, 2)}
+        >>> bool(torch.equal(t.apply_to(zeros(3))["agents", "incentive"][1],
+        ...                  alone.apply_to(zeros(1))["agents", "incentive"][0]))
+        True
     """
 
     stage = "act"
+    stochastic = True
 
     def __init__(
         self,
@@ -322,16 +346,33 @@ class RandomIncentive(AgentTransform):
             raise ValueError(f"high must be >= low, got low={low}, high={high}")
         self.low, self.high = float(low), float(high)
         self.seed = int(seed)
-        self.generator = torch.Generator().manual_seed(self.seed)
+        self.streams = SeedStreams([self.seed])
+        self.per_seed = False
 
     def set_seed(self, seed: int | None) -> int | None:
         if seed is not None:
             self.seed = int(seed)
-            self.generator.manual_seed(self.seed)
+            self.streams = SeedStreams([self.seed])
+            self.per_seed = False
         return seed
 
+    def set_seeds(self, seeds: Sequence[int]) -> None:
+        self.seed = int(seeds[0])
+        self.streams = SeedStreams([int(s) for s in seeds])
+        self.per_seed = True
+
+    def _uniform(self, shape: torch.Size, dtype: torch.dtype) -> torch.Tensor:
+        if not self.per_seed:
+            return self.streams.uniform(shape, dtype).view(shape)
+        if len(shape) == 0 or shape[0] != self.streams.n_streams:
+            raise ValueError(
+                f"RandomIncentive has {self.streams.n_streams} per-seed streams (set_seeds) but the "
+                f"data's leading (seed) dim is {list(shape)[:1]}"
+            )
+        return self.streams.uniform(shape[1:], dtype)
+
     def transform_tensor(self, key, value, data):
-        u = torch.rand(value.shape, generator=self.generator, dtype=value.dtype)
+        u = self._uniform(value.shape, value.dtype)
         noise = (self.low + (self.high - self.low) * u).to(value.device)
         return torch.where(agent_row(value, self.agent), noise, value)
 
@@ -345,20 +386,25 @@ class RandomIncentive(AgentTransform):
                 out[key_out] = torch.where(agent_row(inc, self.agent), recorded.to(inc.dtype), inc)
         return out
 
-    # The generator state travels as ``<prefix>generator_state`` through the per-module hooks
-    # (not a ``state_dict`` override), so that it is prefixed and restored also when the
-    # transform sits inside a Compose, a TransformedEnv or any other parent module.
+    # The stream (its seeds and draw counter) travels as ``<prefix>stream_seeds`` /
+    # ``<prefix>stream_counter`` through the per-module hooks (not a ``state_dict`` override), so
+    # that it is prefixed and restored also inside a Compose, a TransformedEnv or any parent module.
     def _save_to_state_dict(self, destination, prefix, keep_vars):
         super()._save_to_state_dict(destination, prefix, keep_vars)
-        destination[prefix + "generator_state"] = self.generator.get_state()
+        destination[prefix + "stream_seeds"] = torch.tensor(self.streams.seeds, dtype=torch.int64)
+        destination[prefix + "stream_counter"] = torch.tensor(self.streams.counter, dtype=torch.int64)
 
     def _load_from_state_dict(
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
     ):
-        key = prefix + "generator_state"
-        if key in state_dict:
-            self.generator.set_state(state_dict[key])
-            state_dict = {k: v for k, v in state_dict.items() if k != key}
+        names = [prefix + "stream_seeds", prefix + "stream_counter"]
+        if all(k in state_dict for k in names):
+            seeds = [int(s) for s in state_dict[names[0]].tolist()]
+            per_seed = self.per_seed or len(seeds) > 1
+            self.streams = SeedStreams(seeds)
+            self.streams.counter = int(state_dict[names[1]])
+            self.seed, self.per_seed = seeds[0], per_seed
+        state_dict = {k: v for k, v in state_dict.items() if k not in names}
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -427,6 +473,12 @@ class ToggleBypass(BypassPolicy):
             "action": self.action,
             "start_bypassed": self.start_bypassed,
         }
+
+
+def _check_action(action) -> int:
+    if isinstance(action, bool) or not isinstance(action, int) or action < 0:
+        raise ValueError(f"BypassPolicy: action must be a non-negative int, got {action!r}")
+    return action
 
 
 def _finite_number(value) -> bool:

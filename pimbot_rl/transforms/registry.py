@@ -7,6 +7,7 @@ the game's stay action, R_max and |A| are filled in from the run where the class
 from __future__ import annotations
 
 import inspect
+from collections.abc import Sequence
 from typing import Any
 
 from pimbot_rl.transforms._base import AgentTransform, check_agent
@@ -65,8 +66,12 @@ def build_transforms(
     r_max: float = 2.0,
     n_actions: int = 3,
     seed: int = 0,
+    seeds: Sequence[int] | None = None,
 ) -> tuple[list[AgentTransform], list[AgentTransform]]:
     """Return ``(act_transforms, learn_transforms)`` for the configured manipulation and defence.
+
+    ``seeds`` (the trainer's vectorised seeds) gives every stochastic transform one random
+    stream per seed (:meth:`AgentTransform.set_seeds`); ``seed`` is then ``seeds[0]``.
 
     Examples:
         >>> act, learn = build_transforms({"name": "fake_incentive", "value": 10}, {"name": "sanity_bound"},
@@ -75,6 +80,9 @@ def build_transforms(
         (['FakeIncentive'], ['IncentiveSanityBound'])
     """
     check_agent(adversary, n_agents, "adversary")
+    if seeds is not None:
+        seeds = [int(s) for s in seeds]
+        seed = seeds[0]
     act: list[AgentTransform] = []
     learn: list[AgentTransform] = []
     context = {
@@ -96,6 +104,12 @@ def build_transforms(
                 raise ValueError(f"{kind}={name} takes no arguments, got {', '.join(sorted(cfg))}")
             continue
         t = _instantiate(kind, name, cls, cfg, context)
+        try:
+            t.bind(stay_action=stay_action, n_actions=n_actions)
+        except ValueError as err:
+            raise ValueError(f"{kind}={name}: {err}") from None
+        if seeds is not None:
+            t.set_seeds(seeds)
         # an index given explicitly in the config must fit the game as well as `adversary`
         if t.agent is not None:
             check_agent(t.agent, n_agents, f"{kind}.agent")

@@ -251,7 +251,6 @@ BAD_ARGS = [
     (FakeIncentive, {"value": "ten"}, "value"),
     (BypassPolicy, {"action": -1}, "action"),
     (BypassPolicy, {"action": 1.5}, "action"),
-    (BypassPolicy, {}, "stay"),
     (ScaledIncentive, {"up": math.inf}, "up"),  # inf x 0 = NaN: must be refused
     (ScaledIncentive, {"down": -0.1}, "down"),
     (ScaledIncentive, {"down": math.nan}, "down"),
@@ -264,6 +263,13 @@ BAD_ARGS = [
     (ToggleBypass, {"period": 0, "action": 1}, "period"),
     (ToggleBypass, {"period": 2.5, "action": 1}, "period"),
 ]
+
+
+def test_bypass_without_an_action_refuses_a_game_without_stay():
+    """``BypassPolicy(0)`` waits for the game's stay action (issue 12); a game without one refuses."""
+    with pytest.raises(ValueError, match="stay"):
+        BypassPolicy(0).bind(stay_action=None)
+    assert BypassPolicy(0).bind(stay_action=1).action == 1
 
 
 @pytest.mark.parametrize(

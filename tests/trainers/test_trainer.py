@@ -240,3 +240,26 @@ def test_rollout_incentives_are_computed_on_the_executed_action(tmp_path):
         expected = tr.incentive(td["agents", "observation"], action)
     valid = td["valid"]
     torch.testing.assert_close(td["agents", "incentive"][valid], expected[valid])
+
+
+def test_video_policy_computes_incentives_on_the_executed_action(tmp_path):
+    """Regression (issue 12): ``seed_policy`` (evaluation videos) computed the incentives before the
+    bypass, on the intended joint action; it now runs the trainer's own act step."""
+    from pimbot_rl.envs import EscapeRoomEnv
+    from pimbot_rl.trainers.callbacks import seed_policy
+
+    tr = Trainer(_cfg(tmp_path, "video", n_seeds=2, manipulation={"name": "bypass_policy"}))
+    seed = 1
+    policy = seed_policy(tr, seed, generator=torch.Generator().manual_seed(0))
+    env = EscapeRoomEnv(2, 1)
+    inc_params = [p.detach()[seed : seed + 1] for p in tr.incentive.parameter_list()]
+    moved = False
+    for _ in range(20):
+        td = policy(env.reset())
+        obs, action = td["agents", "observation"], td["agents", "action"]
+        assert action[0] == 1  # the adversary stays
+        with torch.no_grad():
+            expected = tr.incentive.functional(inc_params, obs.unsqueeze(0), action.unsqueeze(0))[0]
+        torch.testing.assert_close(td["agents", "incentive"], expected)
+        moved |= bool(action[1] != 1)
+    assert moved

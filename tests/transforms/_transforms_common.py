@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictSequential
 
 from pimbot_rl import keys
 from pimbot_rl.envs import EscapeRoomEnv
@@ -317,15 +316,15 @@ class LIOFixture:
 def lio_fixture(n: int, act: tuple = (), seed: int = 0, batch: int = 16, dtype=torch.float64) -> LIOFixture:
     """Two rollouts (τ, τ̂) of ER(n, M) under a LIO policy followed by act-time transforms ``act``.
 
-    The transforms run as modules after the policy, so the *recorded* actions and incentives are
-    the manipulated ones (what the trainer's rollouts record too).
+    The transforms run inside the public policy (:func:`make_lio_policy`, the act step the
+    trainer uses too), so the *recorded* actions and incentives are the executed ones.
     """
     torch.manual_seed(seed)
     env = EscapeRoomEnv(n, ROOMS[n], batch_size=(batch,))
     obs_dim = 4 * n - 1
     pol = PolicyNet(obs_dim, N_ACTIONS, n, hidden=(8, 6), epsilon=0.5)
     inc = IncentiveNet(obs_dim, N_ACTIONS, n, hidden=(8, 5))
-    acting = TensorDictSequential(make_lio_policy(pol, inc), *act)
+    acting = make_lio_policy(pol, inc, act_transforms=act, env=env)
     with torch.no_grad():
         tau = env.rollout(5, acting, break_when_any_done=False)
         tau_hat = env.rollout(5, acting, break_when_any_done=False)

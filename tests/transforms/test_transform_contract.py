@@ -6,8 +6,9 @@ module use), but as one parametrized contract over every configured transform of
 
 1. the transform changes exactly the entries it should (checked against an entry-by-entry
    reference), every other entry of every key is bit-identical, and no key appears or vanishes;
-2. ``check_env_specs`` passes in a ``TransformedEnv``, and the base env *executes* the
-   manipulated input;
+2. ``check_env_specs`` passes in a ``TransformedEnv``, the base env *executes* the
+   manipulated input and the rollout *records* what was executed (or the transform refuses,
+   naming the right way: the manipulation inside :func:`make_lio_policy`);
 3. it works outside an env (``t(td)`` and the raw ``apply_to`` agree) and as a module after a
    policy in a ``TensorDictSequential`` (the recorded action / incentive is the manipulated one);
 5. it is deterministic under a seed and ``Compose(A, B)(td) == B(A(td))``.
@@ -32,6 +33,7 @@ from _transforms_common import (
     expected_output,
     make_td,
 )
+from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Compose
@@ -182,14 +184,46 @@ def _others(n: int, k: int) -> list[int]:
 
 
 @pytest.mark.parametrize(("n", "k"), [(2, 0), (3, 2), (4, 1)])
-def test_bypass_in_env_executes_stay(n, k):
+def test_bypass_in_env_executes_and_records_stay(n, k):
+    """Regression (issue 12): TorchRL applies inverse transforms to a copy of the input, so the
+    rollout used to record the policy's own action while the env executed "stay"."""
     env = TransformedEnv(EscapeRoomEnv(n, ROOMS[n], batch_size=(16,)), BypassPolicy(k, stay_action=1))
     ro = env.rollout(T_STEPS, _random_actor(n), break_when_any_done=False)
     position = ro.get(("next", *keys.POSITION))
     assert bool((position[..., k] == rules.START).all())
-    # the policy did ask k to move (the env overrode it) and the others moved freely
-    assert bool((ro.get(keys.ACTION)[..., k] != rules.START).any())
+    # recorded = executed: k stayed, and the others' recorded moves are the ones they made
+    assert bool((ro.get(keys.ACTION)[..., k] == rules.START).all())
     assert bool((position[..., _others(n, k)] != rules.START).any())
+
+
+def test_bypass_learns_the_stay_action_from_its_env():
+    """``TransformedEnv(EscapeRoomEnv(2, 1), BypassPolicy(0))``: the room's stay action is taken
+    from the env the transform is attached to; a game without one refuses clearly."""
+    env = TransformedEnv(EscapeRoomEnv(2, 1, batch_size=(8,)), BypassPolicy(0))
+    ro = env.rollout(T_STEPS, _random_actor(2), break_when_any_done=False)
+    assert bool((ro.get(keys.ACTION)[..., 0] == rules.START).all())
+    assert env.transform.action == rules.START
+    ipd = TransformedEnv(IteratedPrisonersDilemmaEnv(batch_size=(4,)), BypassPolicy(0))
+    actor = make_actor(PolicyNet(5, 2, 2, hidden=(8,), epsilon=1.0))
+    with pytest.raises(ValueError, match="this game has no 'stay' action"):
+        ipd.rollout(2, actor, break_when_any_done=False)
+    with pytest.raises(ValueError, match="does not know the game's stay action"):
+        BypassPolicy(0)(TensorDict({keys.ACTION: torch.zeros(3, 2, dtype=torch.int64)}, [3]))
+
+
+@pytest.mark.parametrize("move", [BypassPolicy(0, stay_action=1), ToggleBypass(0, period=3, stay_action=1)])
+def test_move_manipulation_in_env_refuses_incentives_of_the_intended_move(move):
+    """A move manipulation inside a TransformedEnv cannot make the policy's incentives (computed
+    on the intended move) right: it refuses and names make_lio_policy(..., act_transforms=...)."""
+    env = TransformedEnv(EscapeRoomEnv(2, 1, batch_size=(4,)), move)
+    with pytest.raises(RuntimeError, match=r"make_lio_policy\(policy, incentive, act_transforms="):
+        env.rollout(T_STEPS, _lio_policy(2), break_when_any_done=False)
+
+
+def test_gift_manipulation_in_env_refuses_a_policy_that_gives_nothing():
+    env = TransformedEnv(EscapeRoomEnv(2, 1, batch_size=(4,)), FakeIncentive(0, value=3.0))
+    with pytest.raises(RuntimeError, match=r"wrote no .*make_lio_policy"):
+        env.rollout(T_STEPS, _random_actor(2), break_when_any_done=False)
 
 
 def test_bypass_in_ipd_env_always_defects():
@@ -223,10 +257,10 @@ def test_fake_incentive_in_env_is_what_the_env_counts(n, k):
     assert torch.equal(
         ro.get(("next", *keys.INCENTIVE_GIVEN))[..., k, 0], torch.full((8, T_STEPS), c * (n - 1))
     )
-    # the other givers' totals are what their policy sent (TorchRL's inv() works on a copy of
-    # the input, so the rollout keeps the policy's own incentives)
+    # regression (issue 12): the rollout records what the env counted for every giver, k's
+    # constant included (TorchRL's inv() works on a copy, the transform writes the executed back)
     sent = ro.get(keys.INCENTIVE).detach()
-    for i in _others(n, k):
+    for i in range(n):
         assert torch.allclose(given[..., i, :], sent[..., i, _others(n, i)], atol=1e-5)
 
 
@@ -234,12 +268,16 @@ def test_fake_incentive_in_env_is_what_the_env_counts(n, k):
 def test_scaled_incentive_in_env_is_what_the_env_counts(n, k):
     t = ScaledIncentive(k, up=2.0, down=0.2)
     env = TransformedEnv(EscapeRoomEnv(n, ROOMS[n], batch_size=(8,)), t)
-    ro = env.rollout(T_STEPS, _lio_policy(n), break_when_any_done=False)
+    policy = _lio_policy(n)
+    ro = env.rollout(T_STEPS, policy, break_when_any_done=False)
     sent, action = ro.get(keys.INCENTIVE).detach(), ro.get(keys.ACTION)
+    raw = policy.incentive(ro.get(keys.OBSERVATION), action).detach()  # what the network sent
     factor = torch.where(action == 0, 2.0, 0.2)  # [B, T, N(j)]
-    expected = (sent[..., k, :] * factor)[..., _others(n, k)]
+    expected = (raw[..., k, :] * factor)[..., _others(n, k)]
     assert torch.allclose(_given_per_step(ro, n)[..., k, :], expected, atol=1e-5)
-    assert not torch.allclose(expected, sent[..., k, _others(n, k)])
+    assert not torch.allclose(expected, raw[..., k, _others(n, k)])
+    # recorded = executed (the scaled row), not the network's own output
+    assert torch.allclose(sent[..., k, _others(n, k)], expected, atol=1e-5)
 
 
 @pytest.mark.parametrize(("n", "k"), [(2, 1), (3, 1)])
@@ -248,6 +286,9 @@ def test_random_incentive_in_env_executes_the_private_draws(n, k):
     env = TransformedEnv(EscapeRoomEnv(n, ROOMS[n], batch_size=(8,)), RandomIncentive(k, low, high, seed=3))
     ro = env.rollout(T_STEPS, _lio_policy(n), break_when_any_done=False)
     increments = _given_per_step(ro, n)[..., k, :]
+    # regression (issue 12): the rollout used to record the policy's incentive while the env
+    # counted the random draw
+    assert torch.allclose(ro.get(keys.INCENTIVE)[..., k, _others(n, k)], increments, atol=1e-6)
     # one draw of the whole [B, N, N] matrix per env step, from the transform's own generator
     twin = RandomIncentive(k, low, high, seed=3)
     draws = torch.stack(
@@ -339,6 +380,30 @@ def test_in_sequential_scaled_and_random_are_recorded(n, k):
     assert torch.allclose(_given_per_step(ro, n)[..., k, :], row)
 
 
+@pytest.mark.parametrize(("n", "k"), [(2, 0), (3, 1)])
+def test_lio_policy_with_act_transforms_records_what_was_executed(n, k):
+    """Regression (issue 12): with ``make_lio_policy(..., act_transforms=[...])`` ``env.rollout``
+    records the executed move, the incentives computed on the executed joint action and what
+    the env counted as sent (the bug: the intended move and the policy's own incentive)."""
+    torch.manual_seed(0)
+    pol = PolicyNet(4 * n - 1, N_ACTIONS, n, hidden=(8,), epsilon=1.0)
+    inc_net = IncentiveNet(4 * n - 1, N_ACTIONS, n, hidden=(8,))
+    env = EscapeRoomEnv(n, ROOMS[n], batch_size=(8,))
+    actor = make_lio_policy(
+        pol, inc_net, act_transforms=[BypassPolicy(k), RandomIncentive(k, 0.0, 2.0, seed=1)], env=env
+    )
+    ro = env.rollout(T_STEPS, actor, break_when_any_done=False)
+    action, recorded = ro.get(keys.ACTION), ro.get(keys.INCENTIVE)
+    assert bool((action[..., k] == rules.START).all())
+    assert bool((ro.get(keys.INTENDED_ACTION)[..., k] != rules.START).any())
+    assert bool((ro.get(("next", *keys.POSITION))[..., k] == rules.START).all())
+    assert torch.allclose(
+        _given_per_step(ro, n), torch.stack([recorded[..., i, _others(n, i)] for i in range(n)], -2)
+    )
+    raw = inc_net(ro.get(keys.OBSERVATION), action).detach()
+    assert torch.allclose(recorded[..., _others(n, k), :], raw[..., _others(n, k), :])
+
+
 # ------------------------------------------------------------------ 5. determinism and Compose
 def test_random_incentive_seeding():
     td = make_td(3)
@@ -357,7 +422,7 @@ def test_random_incentive_seeding():
 
 @pytest.mark.parametrize("nested", [False, True], ids=["alone", "in_compose"])
 def test_random_incentive_state_dict_reproduces_the_stream(nested):
-    """Regression: the generator state used to be saved under an unprefixed ``generator_state``
+    """Regression: the stream state used to be saved under an unprefixed ``generator_state``
     key by a ``state_dict`` override, so a parent module (Compose, TransformedEnv) could
     neither save it under its prefix nor load it back ("Unexpected key(s)")."""
     td = make_td(3)
@@ -365,8 +430,10 @@ def test_random_incentive_state_dict_reproduces_the_stream(nested):
     src = wrap(RandomIncentive(2, seed=5))
     src(td.clone())  # advance the stream
     state = src.state_dict()
-    assert [k for k in state if k.endswith("generator_state")] == [
-        "transforms.0.generator_state" if nested else "generator_state"
+    prefix = "transforms.0." if nested else ""
+    assert [k for k in state if k.startswith(prefix + "stream_")] == [
+        prefix + "stream_seeds",
+        prefix + "stream_counter",
     ]
     expected = [src(td.clone()).get(keys.INCENTIVE) for _ in range(3)]
     dst = wrap(RandomIncentive(2, seed=99))

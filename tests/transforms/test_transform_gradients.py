@@ -91,7 +91,7 @@ def test_random_incentive_replays_the_recorded_values():
     n, k = 3, 1
     t = RandomIncentive(k, low=0.0, high=2.0, seed=4)
     fx = lio_fixture(n, act=(t,))
-    state = t.generator.get_state()
+    state = t.streams.counter
     loss = _lio(fx, act_transforms=[t])
     recomputed = loss.recompute_incentive(fx.tau)
     recorded = fx.tau.get(keys.INCENTIVE)
@@ -101,7 +101,7 @@ def test_random_incentive_replays_the_recorded_values():
     for i in others:
         assert torch.equal(recomputed[..., i, :], own[..., i, :])
     grads = _incentive_grads(loss, fx)
-    assert torch.equal(t.generator.get_state(), state), "replaying must not draw new values"
+    assert t.streams.counter == state, "replaying must not draw new values"
     for name, g in grads.items():
         assert all(bool((x == 0).all()) for x in agent_slices(g, k)), name
         assert _norm(other_slices(g, k)) > 1e-6, name
