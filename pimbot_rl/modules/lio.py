@@ -24,7 +24,16 @@ from torchrl.modules import ProbabilisticActor
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
-from pimbot_rl.modules.mlp import AgentMLP, PreparedMLP, agent_mlp, check_size
+from pimbot_rl.modules.mlp import (
+    AgentMLP,
+    PreparedMLP,
+    activation_derivative,
+    agent_mlp,
+    block_forward,
+    block_weights,
+    check_size,
+    to_blocks,
+)
 from pimbot_rl.rng import sample_categorical
 from pimbot_rl.transforms.act import ActPipeline
 
@@ -60,6 +69,7 @@ class PolicyNet(_AgentNet):
         param_shape: parameter batch dims, ``(n_seeds,)`` for vectorised seeds.
         epsilon: initial ε of the mixture (a buffer; trainers update it every iteration).
         generators: one generator per seed for the initialisation.
+        activation: hidden-layer activation (ReLU, as LIO), used by every forward.
 
     Examples:
         >>> import torch
@@ -78,12 +88,16 @@ class PolicyNet(_AgentNet):
         param_shape: Sequence[int] = (),
         epsilon: float = 0.0,
         generators: Sequence[torch.Generator] | None = None,
+        *,
+        activation=torch.relu,
     ) -> None:
         super().__init__()
         check_size("n_actions", n_actions)
         if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon must be a number in [0, 1], got {epsilon!r}")
-        self.mlp = AgentMLP(obs_dim, hidden, n_actions, n_agents, param_shape, generators=generators)
+        self.mlp = AgentMLP(
+            obs_dim, hidden, n_actions, n_agents, param_shape, generators=generators, activation=activation
+        )
         self.n_actions = int(n_actions)
         self.n_agents = int(n_agents)
         self.register_buffer("epsilon", torch.tensor(float(epsilon)))
@@ -98,7 +112,7 @@ class PolicyNet(_AgentNet):
         """Probabilities under ``params`` (same order as :meth:`parameter_list`)."""
         weights, biases = self.mlp.split(params)
         n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
-        logits = agent_mlp(obs, weights, biases, n_param_dims)
+        logits = agent_mlp(obs, weights, biases, n_param_dims, self.mlp.activation)
         return mixture_probs(logits, self.epsilon if epsilon is None else epsilon)
 
     @torch.no_grad()
@@ -126,18 +140,14 @@ class PolicyNet(_AgentNet):
         p = self.mlp.n_param_dims
         param_shape = weights[0].shape[:p]
         if tuple(obs.shape[:p]) != tuple(param_shape):
-            obs = obs.expand(*param_shape, *obs.shape[p:])
             action = action.expand(*param_shape, *action.shape[p:])
-        rows = math.prod(obs.shape[p:-2])
-        h = obs.movedim(-2, p).reshape(-1, rows, obs.shape[-1])
-        acts, zs = [], []
+        h, extra_shape = to_blocks(obs, param_shape)
+        rows = math.prod(extra_shape)
+        block_w, block_b = block_weights(weights, biases)
+        trace: list[tuple[torch.Tensor, torch.Tensor]] = []
+        h = block_forward(h, block_w, block_b, self.mlp.activation, trace)  # the one MLP forward
+        acts, zs = [a for a, _ in trace], [z for _, z in trace]
         last = len(weights) - 1
-        for l, (w, b) in enumerate(zip(weights, biases)):
-            w = w.reshape(-1, w.shape[-2], w.shape[-1])
-            acts.append(h)
-            z = torch.bmm(h, w) if b is None else torch.baddbmm(b.reshape(-1, 1, b.shape[-1]), h, w)
-            zs.append(z)
-            h = torch.relu(z) if l != last else z
         eps = float(self.epsilon if epsilon is None else epsilon)
         soft = torch.softmax(h, dim=-1)
         a = action.movedim(-1, p).reshape(-1, rows, 1)
@@ -152,8 +162,8 @@ class PolicyNet(_AgentNet):
                 act = torch.cat([act, torch.ones_like(act[..., :1])], dim=-1)
             feats.append((act, delta))
             if l > 0:
-                w = weights[l].reshape(-1, weights[l].shape[-2], weights[l].shape[-1])
-                delta = torch.bmm(delta, w.transpose(-1, -2)) * (zs[l - 1] > 0).to(delta.dtype)
+                grad_act = activation_derivative(self.mlp.activation, zs[l - 1], acts[l])
+                delta = torch.bmm(delta, block_w[l].transpose(-1, -2)) * grad_act
         return feats[::-1]
 
     def prepared(self, params: Sequence[torch.Tensor] | None = None, epsilon: float = 0.0):
@@ -179,13 +189,15 @@ _ONEHOT_INDEX: dict[tuple, torch.Tensor] = {}
 
 def _prepared(module, params) -> PreparedMLP:
     """A :class:`PreparedMLP` of explicit ``params``, or a cached one viewing the module's own."""
+    activation = module.mlp.activation
     if params is not None:
-        return PreparedMLP(*module.mlp.split(params), module.mlp.n_param_dims)
+        return PreparedMLP(*module.mlp.split(params), module.mlp.n_param_dims, activation)
     own = module.parameter_list()
     cached = module.__dict__.get("_prepared_cache")
     if cached is None or any(a is not b for a, b in zip(cached[0], own)):
         with torch.inference_mode(False), torch.no_grad():
-            cached = (own, PreparedMLP(*module.mlp.split([p.detach() for p in own]), module.mlp.n_param_dims))
+            detached = [p.detach() for p in own]
+            cached = (own, PreparedMLP(*module.mlp.split(detached), module.mlp.n_param_dims, activation))
         module.__dict__["_prepared_cache"] = cached
     return cached[1]
 
@@ -232,6 +244,7 @@ class IncentiveNet(_AgentNet):
         r_max: incentives lie in ``[0, r_max]`` (LIO: 2 in Escape Room, 3 in IPD).
         param_shape: parameter batch dims, ``(n_seeds,)`` for vectorised seeds.
         generators: one generator per seed for the initialisation.
+        activation: hidden-layer activation (ReLU, as LIO), used by every forward.
 
     Examples:
         >>> import torch
@@ -250,6 +263,8 @@ class IncentiveNet(_AgentNet):
         r_max: float = 2.0,
         param_shape: Sequence[int] = (),
         generators: Sequence[torch.Generator] | None = None,
+        *,
+        activation=torch.relu,
     ) -> None:
         super().__init__()
         if (
@@ -263,7 +278,14 @@ class IncentiveNet(_AgentNet):
             check_size(name, v)
         in_dim = obs_dim + (n_agents - 1) * n_actions
         self.mlp = AgentMLP(
-            in_dim, hidden, n_agents, n_agents, param_shape, out_bias=False, generators=generators
+            in_dim,
+            hidden,
+            n_agents,
+            n_agents,
+            param_shape,
+            out_bias=False,
+            generators=generators,
+            activation=activation,
         )
         self.n_actions = int(n_actions)
         self.n_agents = int(n_agents)
@@ -281,7 +303,7 @@ class IncentiveNet(_AgentNet):
         weights, biases = self.mlp.split(params)
         x = torch.cat([obs, others_actions_onehot(action, self.n_actions, obs.dtype)], dim=-1)
         n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
-        out = agent_mlp(x, weights, biases, n_param_dims)
+        out = agent_mlp(x, weights, biases, n_param_dims, self.mlp.activation)
         return torch.sigmoid(out) * (self.r_max * self._offdiag).to(out.dtype)
 
     def prepared(self, params: Sequence[torch.Tensor] | None = None):

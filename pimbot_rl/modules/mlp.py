@@ -7,17 +7,106 @@ layer therefore holds a stacked weight of shape ``[*P, N, in, out]`` where ``P``
 episodes and time) is mapped to ``[*P, *E, N, out]`` — agent ``n`` of seed ``s`` only ever
 sees its own weights, so no information crosses agents or seeds.
 
-The forward pass is also available as a pure function, :func:`agent_mlp`, so the LIO
-lookahead can evaluate the same network with updated parameters θ̂ that carry a graph.
+The forward pass is defined once, :func:`block_forward` (one batched matmul per layer on
+``[(seed, agent) blocks, rows, features]``). :func:`agent_mlp` (the pure function the LIO
+lookahead evaluates with updated parameters θ̂ that carry a graph), :class:`PreparedMLP` (the
+rollouts' no-grad fast path) and the per-sample gradient factors of
+:meth:`~pimbot_rl.modules.PolicyNet.log_prob_grad_features` all call it, with the network's
+``activation``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
+
+Activation = Callable[[torch.Tensor], torch.Tensor]
+
+
+def to_blocks(x: torch.Tensor, param_shape: Sequence[int]) -> tuple[torch.Tensor, torch.Size]:
+    """``[*P, *E, N, in] -> [prod(P)·N, prod(E), in]``: one block of rows per (parameter slice, agent).
+
+    Leading dims of size 1 broadcast against ``P``. Returns the blocks and ``E``.
+    """
+    p = len(param_shape)
+    if x.dim() < p + 2:
+        raise ValueError(
+            f"input of shape {list(x.shape)} has fewer dims than the {p} parameter "
+            "batch dims + (n_agents, features) the network expects"
+        )
+    if tuple(x.shape[:p]) != tuple(param_shape):
+        x = x.expand(*param_shape, *x.shape[p:])
+    extra_shape = x.shape[p:-2]
+    rows = math.prod(extra_shape)
+    if rows == 1:  # [*P, 1.., N, in] is already [prod(P)·N, 1, in] in memory
+        return x.reshape(-1, 1, x.shape[-1]), extra_shape
+    return x.movedim(-2, p).reshape(-1, rows, x.shape[-1]), extra_shape
+
+
+def from_blocks(
+    h: torch.Tensor, param_shape: Sequence[int], n_agents: int, extra_shape: torch.Size
+) -> torch.Tensor:
+    """The inverse of :func:`to_blocks`: ``[prod(P)·N, prod(E), out] -> [*P, *E, N, out]``."""
+    if math.prod(extra_shape) == 1:
+        return h.view(*param_shape, *extra_shape, n_agents, h.shape[-1])
+    out = h.view(*param_shape, n_agents, *extra_shape, h.shape[-1])
+    return out.movedim(len(param_shape), -2)
+
+
+def block_forward(
+    h: torch.Tensor,
+    weights: Sequence[torch.Tensor],
+    biases: Sequence[torch.Tensor | None],
+    activation: Activation = torch.relu,
+    trace: list | None = None,
+) -> torch.Tensor:
+    """THE forward pass of pimbot_rl's MLPs, on blocks: one batched matmul (+ activation) per layer.
+
+    Every other forward (:func:`agent_mlp`, :class:`PreparedMLP`, the per-sample gradient
+    factors of :meth:`~pimbot_rl.modules.PolicyNet.log_prob_grad_features`) calls it.
+
+    Args:
+        h: ``[blocks, rows, in]`` (see :func:`to_blocks`).
+        weights: per layer ``[blocks, in_l, out_l]``.
+        biases: per layer ``[blocks, 1, out_l]`` or ``None``.
+        activation: applied after every layer but the last.
+        trace: if given, receives ``(input, pre-activation)`` of every layer (for backprop by hand).
+    """
+    last = len(weights) - 1
+    for l, (w, b) in enumerate(zip(weights, biases)):
+        z = torch.bmm(h, w) if b is None else torch.baddbmm(b, h, w)
+        if trace is not None:
+            trace.append((h, z))
+        h = activation(z) if l != last else z
+    return h
+
+
+def block_weights(
+    weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor | None]
+) -> tuple[list[torch.Tensor], list[torch.Tensor | None]]:
+    """Per-layer ``[*P, N, in, out]`` / ``[*P, N, out]`` parameters as :func:`block_forward` blocks."""
+    return (
+        [w.reshape(-1, w.shape[-2], w.shape[-1]) for w in weights],
+        [None if b is None else b.reshape(-1, 1, b.shape[-1]) for b in biases],
+    )
+
+
+def activation_derivative(
+    activation: Activation, z: torch.Tensor, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``activation'(z)`` elementwise (ReLU and tanh in closed form, any other by autograd)."""
+    if activation is torch.relu or activation is torch.nn.functional.relu:
+        return (z > 0).to(z.dtype)
+    if activation is torch.tanh:
+        t = torch.tanh(z) if out is None else out
+        return 1.0 - t * t
+    with torch.enable_grad(), torch.inference_mode(False):
+        x = z.detach().clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(activation(x).sum(), x)
+    return g
 
 
 def agent_mlp(
@@ -25,7 +114,7 @@ def agent_mlp(
     weights: Sequence[torch.Tensor],
     biases: Sequence[torch.Tensor | None],
     n_param_dims: int,
-    activation=torch.relu,
+    activation: Activation = torch.relu,
 ) -> torch.Tensor:
     """Evaluate a stack of per-agent MLPs with one batched matmul per layer.
 
@@ -39,67 +128,34 @@ def agent_mlp(
     Returns:
         ``[*P, *E, N, out]``.
     """
-    n_extra = x.dim() - n_param_dims - 2
-    if n_extra < 0:
-        raise ValueError(
-            f"input of shape {list(x.shape)} has fewer dims than the {n_param_dims} parameter "
-            "batch dims + (n_agents, features) the network expects"
-        )
     w0 = weights[0]
     param_shape = w0.shape[:n_param_dims]
-    n_agents = w0.shape[n_param_dims]
-    if tuple(x.shape[:n_param_dims]) != tuple(param_shape):
-        x = x.expand(*param_shape, *x.shape[n_param_dims:])
-    extra_shape = x.shape[n_param_dims:-2]
-    # [*P, *E, N, in] -> [prod(P)·N, prod(E), in]: one bmm per layer for every (seed, agent)
-    h = x.movedim(-2, n_param_dims).reshape(-1, math.prod(extra_shape), x.shape[-1])
-    last = len(weights) - 1
-    for l, (w, b) in enumerate(zip(weights, biases)):
-        w = w.reshape(-1, w.shape[-2], w.shape[-1])
-        if b is not None:
-            h = torch.baddbmm(b.reshape(-1, 1, b.shape[-1]), h, w)
-        else:
-            h = torch.bmm(h, w)
-        if l != last:
-            h = activation(h)
-    out = h.view(*param_shape, n_agents, *extra_shape, h.shape[-1])
-    return out.movedim(n_param_dims, -2)
+    h, extra_shape = to_blocks(x, param_shape)
+    h = block_forward(h, *block_weights(weights, biases), activation)
+    return from_blocks(h, param_shape, w0.shape[n_param_dims], extra_shape)
 
 
 class PreparedMLP:
     """An :func:`agent_mlp` with its weights pre-reshaped for repeated no-grad calls.
 
     Used by the trainer's rollouts, which evaluate the same parameters at every step: the
-    per-call work is then one ``baddbmm`` (+ activation) per layer.
+    per-call work is then one ``baddbmm`` (+ activation) per layer, through the same
+    :func:`block_forward` as :func:`agent_mlp`.
     """
 
-    def __init__(self, weights, biases, n_param_dims: int, activation=torch.relu) -> None:
+    def __init__(self, weights, biases, n_param_dims: int, activation: Activation = torch.relu) -> None:
         w0 = weights[0]
         self.param_shape = tuple(w0.shape[:n_param_dims])
         self.n_param_dims = n_param_dims
         self.n_agents = w0.shape[n_param_dims]
-        self.weights = [w.reshape(-1, w.shape[-2], w.shape[-1]) for w in weights]
-        self.biases = [None if b is None else b.reshape(-1, 1, b.shape[-1]) for b in biases]
+        self.weights, self.biases = block_weights(weights, biases)
         self.activation = activation
         self.out_features = weights[-1].shape[-1]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        p = self.n_param_dims
-        extra_shape = x.shape[p:-2]
-        rows = math.prod(extra_shape)
-        if rows == 1:  # [*P, 1.., N, in] is already [prod(P)·N, 1, in] in memory
-            h = x.reshape(-1, 1, x.shape[-1])
-        else:
-            h = x.movedim(-2, p).reshape(-1, rows, x.shape[-1])
-        last = len(self.weights) - 1
-        for l, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.bmm(h, w) if b is None else torch.baddbmm(b, h, w)
-            if l != last:
-                h = self.activation(h)
-        if rows == 1:
-            return h.view(*self.param_shape, *extra_shape, self.n_agents, self.out_features)
-        out = h.view(*self.param_shape, self.n_agents, *extra_shape, self.out_features)
-        return out.movedim(p, -2)
+        h, extra_shape = to_blocks(x, self.param_shape)
+        h = block_forward(h, self.weights, self.biases, self.activation)
+        return from_blocks(h, self.param_shape, self.n_agents, extra_shape)
 
 
 class AgentMLP(nn.Module):
@@ -118,6 +174,8 @@ class AgentMLP(nn.Module):
         out_bias: whether the last layer has a bias.
         generators: optional list of ``prod(P)`` generators, one per slice of ``P``, used for
             initialisation (vectorised seeds: one generator per seed).
+        activation: elementwise activation after every hidden layer (ReLU, as LIO); every
+            forward of the network (acting, losses, gradient kernels) uses it.
 
     Examples:
         >>> import torch
@@ -136,8 +194,12 @@ class AgentMLP(nn.Module):
         out_bias: bool = True,
         generators: Sequence[torch.Generator] | None = None,
         dtype: torch.dtype = torch.float32,
+        activation: Activation = torch.relu,
     ) -> None:
         super().__init__()
+        if not callable(activation):
+            raise ValueError(f"activation must be a callable (e.g. torch.tanh), got {activation!r}")
+        self.activation = activation
         for name, v in (("in_features", in_features), ("out_features", out_features), ("n_agents", n_agents)):
             check_size(name, v)
         if isinstance(hidden, (str, bytes)) or not hasattr(hidden, "__iter__"):
@@ -184,7 +246,7 @@ class AgentMLP(nn.Module):
         return [getattr(self, f"bias{l}") for l in range(self.n_layers)]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return agent_mlp(x, self.weights(), self.biases(), self.n_param_dims)
+        return agent_mlp(x, self.weights(), self.biases(), self.n_param_dims, self.activation)
 
     def split(self, params: Sequence[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor | None]]:
         """Split a flat ``[w0, b0, w1, b1, ...]`` list (no entry for a missing bias)."""
