@@ -11,7 +11,9 @@ independent seeds trained together (the seed is a batch dim of the networks and 
     loss.apply_update(la)                                   # 5. θ ← θ̂
 
 plus an evaluation without exploration noise (ε = 0) every ``--eval-every`` episodes, logged with TorchRL's
-``CSVLogger`` and ``WandbLogger`` (offline, no account needed).
+``CSVLogger`` and ``WandbLogger`` (offline, no account needed), and per seed to
+``<log-dir>/eval.csv`` (the columns of the trainer's ``eval.csv`` it has: episode, seed,
+collective_return, success_rate), which ``benchmarks/bench_example_vs_trainer.py`` reads.
 
 How long it runs (one CPU core): ``--smoke`` a few seconds (plus ~6 s for the wandb logger to
 start); the default (10 seeds x 25 000 episodes, the paper's budget) about an hour. The
@@ -28,6 +30,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import os
 import time
@@ -128,6 +131,9 @@ def main() -> None:
         )
     for lg in loggers:
         lg.log_hparams(dataclasses.asdict(args))
+    per_seed_csv = open(os.path.join(args.log_dir, "eval.csv"), "w", newline="")  # noqa: SIM115
+    writer = csv.writer(per_seed_csv)
+    writer.writerow(["episode", "seed", "collective_return", "success_rate", "incentive_given"])
 
     t0 = time.time()
     for episode in range(1, args.episodes + 1):
@@ -161,6 +167,9 @@ def main() -> None:
             row["train/epsilon"] = float(policy.epsilon)
             for lg in loggers:
                 lg.log_metrics(row, step=episode)
+            for i, seed in enumerate(seeds):
+                writer.writerow([episode, seed, *(float(metrics[k][i]) for k in metrics)])
+            per_seed_csv.flush()
             per_seed = " ".join(f"{x:.1f}" for x in metrics["collective_return"].tolist())
             print(
                 f"episode {episode:6d}  return {row['eval/collective_return']:6.2f}  "
@@ -168,6 +177,8 @@ def main() -> None:
                 f"{time.time() - t0:.0f}s",
                 flush=True,
             )
+    per_seed_csv.close()
+    print(f"done in {time.time() - t0:.0f}s; per-seed evaluations in {args.log_dir}/eval.csv")
     for lg in loggers:
         if hasattr(lg, "experiment") and hasattr(lg.experiment, "finish"):
             lg.experiment.finish()
