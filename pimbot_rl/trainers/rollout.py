@@ -65,7 +65,7 @@ def rollout(
 
     Returns:
         A tensordict ``[S, E, T']`` (``T' <= max_steps``) with ``("agents", "observation" |
-        "action" | "incentive")``, ``("next", "agents", "reward")``, ``("next", "done" |
+        "action" | "incentive")`` (``"intended_action"`` too under a move manipulation), ``("next", "agents", "reward")``, ``("next", "done" |
         "terminated" | "truncated")``, ``"valid"`` and the core's extras under ``"next"``.
     """
     batch_shape = torch.Size(batch_shape)
@@ -98,8 +98,8 @@ def rollout(
             obs = core.observe(state)
             step = act(obs, lambda o: sample_categorical(act_probs(o), u_all[:, t]), give)  # noqa: B023
             action, inc = step.action, step.incentive
-            if step.intended is not None:
-                intended.append(step.intended)
+            if act.move:  # the sampled moves, recorded whenever a move manipulation may rewrite them
+                intended.append(action if step.intended is None else step.intended)
             state, out = core.step(state, action, inc)
             steps["obs"].append(obs)
             steps["action"].append(action)
@@ -129,7 +129,7 @@ def rollout(
     }
     if record_incentive:
         agents["incentive"] = stack(steps["inc"])
-    if len(intended) == t_len:
+    if intended:
         agents["intended_action"] = stack(intended)
     next_agents = {"reward": stack(steps["reward"]).unsqueeze(-1)}
     next_root: dict = {}

@@ -37,7 +37,7 @@ PARITY_CASES = {
         "reverse_policy": {},
         "scaled_incentive": {},
         "random_incentive": {},
-        "toggle_bypass": {"period": 2, "ipd": {"action": 1, "period": 2}},
+        "toggle_bypass": {"period": 2, "start_bypassed": False, "ipd": {"action": 1, "period": 2}},
     },
     "defence": {"none": {}, "sanity_bound": {}, "contrast_trust": {"warmup": 1}},
 }
