@@ -40,7 +40,9 @@ the recorded tensors (in place), so recorded = executed, and refuses what it can
 * a *move* manipulation refuses (``RuntimeError``) when the policy already wrote an incentive:
   that incentive was computed on the intended move, LIO needs it on the executed joint action.
   Such a transform removes the incentive from the env's action spec (random actions of
-  ``check_env_specs`` then carry none), and works with policies that give nothing (PG actors);
+  ``check_env_specs`` then carry none), and works with policies that give nothing (PG actors;
+  a log-probability such an actor wrote stays the one of its own sample, which pimbot_rl's
+  losses never read: they recompute log-probabilities of the recorded, executed moves);
 * a *gift* manipulation refuses when the policy wrote no incentive to manipulate.
 
 A transform attached to an env learns what it needs from the env's game core through
