@@ -67,6 +67,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from pimbot_rl import keys
+from pimbot_rl.transforms.act import is_move_transform
 
 
 def check_agent(agent: Any, n_agents: int | None = None, name: str = "agent") -> int:
@@ -194,8 +195,6 @@ class AgentTransform(Transform):
             return tensordict
         # inside a TransformedEnv, ``tensordict`` is a shallow copy of what the rollout records
         self._bind_to_container()
-        from pimbot_rl.transforms.act import is_move_transform
-
         name = type(self).__name__
         right_way = (
             f"put it in the policy instead: env.rollout(T, make_lio_policy(policy, incentive, "
@@ -252,8 +251,6 @@ class AgentTransform(Transform):
         return output_spec
 
     def transform_input_spec(self, input_spec):
-        from pimbot_rl.transforms.act import is_move_transform
-
         if self.stage == "act" and is_move_transform(self):
             # inside a TransformedEnv a move manipulation refuses incentives computed on the
             # intended move (see the module docstring): the env's input then carries none
