@@ -397,6 +397,11 @@ class RandomIncentive(AgentTransform):
     def _load_from_state_dict(
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
     ):
+        if prefix + "generator_state" in state_dict:
+            raise ValueError(
+                "RandomIncentive: this state was saved before the per-seed streams (issue 12), with a "
+                "single torch generator; its draws cannot be continued, start the run afresh"
+            )
         names = [prefix + "stream_seeds", prefix + "stream_counter"]
         if all(k in state_dict for k in names):
             seeds = [int(s) for s in state_dict[names[0]].tolist()]

@@ -441,6 +441,11 @@ def test_random_incentive_state_dict_reproduces_the_stream(nested):
     assert all(torch.equal(dst(td.clone()).get(keys.INCENTIVE), e) for e in expected)
 
 
+def test_random_incentive_refuses_a_state_of_the_old_single_generator():
+    with pytest.raises(ValueError, match="per-seed streams"):
+        RandomIncentive(0).load_state_dict({"generator_state": torch.Generator().get_state()})
+
+
 def _fresh(case_id: str, k: int, n: int):
     return next(c for c in CASES if c.id == case_id).make(k, n)
 
