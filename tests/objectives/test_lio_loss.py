@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _objectives_common import random_rollout
 from tensordict import TensorDict
 
 from pimbot_rl.envs import EscapeRoomEnv, IteratedPrisonersDilemmaEnv
@@ -20,15 +21,7 @@ S, E, T = 2, 3, 5
 
 
 def _random_rollout(env, n_agents: int, n_actions: int, seed: int) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-
-    def policy(td):
-        td["agents", "action"] = torch.randint(0, n_actions, (*env.batch_size, n_agents), generator=g)
-        td["agents", "incentive"] = torch.rand(*env.batch_size, n_agents, n_agents, generator=g)
-        return td
-
-    td = env.rollout(T, policy, break_when_any_done=False)
-    return td.apply(lambda x: x.double() if x.is_floating_point() else x)
+    return random_rollout(env, n_agents, n_actions, seed, n_steps=T)
 
 
 def _make(n: int, m: int | None, beta: float, cost: float = 0.0, **kw):
