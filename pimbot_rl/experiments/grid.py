@@ -51,7 +51,7 @@ class Job:
 
 #: the LIO learners ``reproduce --algorithm`` offers (Hydra presets of configs/algorithm/)
 ALGORITHMS = ("lio", "lio_reference")
-DEFAULT_ALGORITHM = "lio"
+DEFAULT_ALGORITHM = "lio_reference"  # the learner that reproduces the published numbers (docs/results)
 
 
 def job_suffix(algorithm: str) -> str:

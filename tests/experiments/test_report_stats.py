@@ -166,12 +166,24 @@ def test_reproduce_report_names_no_path_of_the_machine(tmp_path, capsys):
         '{"command": "pimbot-rl reproduce --out ' + str(out) + " --report-dir " + str(out / "report") + '", '
         '"commit": "abc", "wall_s": 60, "n_jobs": 2, "reused": 0, "job_wall_s_sum": 120}'
     )
-    argv = ["reproduce", "--report-only", "--out", str(out), "--report-dir", str(tmp_path / "rep")]
+    argv = [
+        "reproduce",
+        "--report-only",
+        "--algorithm",
+        "lio",
+        "--out",
+        str(out),
+        "--report-dir",
+        str(tmp_path / "rep"),
+    ]
     main([*argv, "--extra-seeds", str(out30)])
     text = (tmp_path / "rep" / "REPORT.md").read_text()
     assert str(tmp_path) not in text and "/tmp" not in text
     assert "- command: `pimbot-rl reproduce --out OUT --report-dir REPORT_DIR`" in text
-    assert "pimbot-rl reproduce --report-only --out OUT --report-dir REPORT_DIR --extra-seeds EXTRA" in text
+    assert (
+        "pimbot-rl reproduce --report-only --algorithm lio --out OUT --report-dir REPORT_DIR --extra-seeds EXTRA"
+        in text
+    )
     assert "- learner: `--algorithm lio` (`algorithm.incentive_update=own`)" in text
     assert "`runs/broken`: failed" in text and "`../full30`" in text
     assert "No claim is close in any grid (10 seeds (this grid), 30 seeds (`../full30`))" in text
@@ -187,9 +199,11 @@ def test_portable_command_keeps_relative_paths():
 
 
 def test_the_two_learners_never_share_a_run_directory():
-    assert condition_overrides("er_2_1", "none")[1] == "algorithm=lio"
-    lio = paper_grid(n_seeds=30)
-    ref = paper_grid(n_seeds=30, algorithm="lio_reference")
+    # the default is the learner that reproduces the published numbers
+    assert condition_overrides("er_2_1", "none")[1] == "algorithm=lio_reference"
+    assert condition_overrides("er_2_1", "none", "lio")[1] == "algorithm=lio"
+    lio = paper_grid(n_seeds=30, algorithm="lio")
+    ref = paper_grid(n_seeds=30)
     assert len(lio) == len(ref) == 34
     lio_names, ref_names = {j.name for j in lio}, {j.name for j in ref}
     assert lio_names & ref_names == {"er_2_1__pg"}  # the PG baseline is learner-independent

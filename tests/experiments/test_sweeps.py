@@ -148,6 +148,7 @@ def test_reproduce_dispatches_the_grid_through_a_launcher(tmp_path):
     cmd = [sys.executable, "-m", "pimbot_rl.cli", "reproduce", "--launcher", "joblib", "--workers", "1"]
     cmd += ["--out", str(out), "--report-dir", str(tmp_path / "report"), "--rooms", "er_2_1"]
     cmd += ["--conditions", "none", "--no-defences", "--no-baseline", "--episodes", "40", "--seeds", "1"]
+    cmd += ["--algorithm", "lio"]  # the run layout of the per-giver learner (no learner suffix)
     proc = subprocess.run(cmd, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "[1/1] er_2_1__none: ok" in proc.stdout
