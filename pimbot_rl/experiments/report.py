@@ -291,23 +291,30 @@ def convergence_rows(t: pd.DataFrame) -> tuple[list[str], dict]:
     return lines, conv_stats
 
 
+def _main_cells(t: pd.DataFrame, rooms=None):
+    """``(room, condition, final per-seed table)`` of every undefended cell, in report order."""
+    main = t[t["defence"] == "none"]
+    if rooms is not None:
+        main = main[main["room"].isin(rooms)]
+    for room in [r for r in ROOM_LABELS if r in set(main["room"])]:
+        for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
+            yield room, cond, final_per_seed(_cell(main, room, cond))
+
+
 def final_table(t: pd.DataFrame) -> list[str]:
     lines = [
         "| room | condition | success | collective return | adversary extrinsic | adversary total | "
         "cooperators extrinsic | cooperators total | adversary given | adversary received |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    main = t[t["defence"] == "none"]
-    for room in [r for r in ROOM_LABELS if r in set(main["room"])]:
-        for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
-            f = final_per_seed(_cell(main, room, cond))
-            ret, tot = _agent_cols(f, "return_"), _agent_cols(f, "total_return_")
-            lines.append(
-                f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_fmt(f['success_rate'].median())} | "
-                f"{_fmt(f['collective_return'].median())} | {_fmt(f[ret[0]].median())} | {_fmt(f[tot[0]].median())} | "
-                f"{_fmt(f[ret[1:]].mean(axis=1).median())} | {_fmt(f[tot[1:]].mean(axis=1).median())} | "
-                f"{_fmt(f['given_0'].median())} | {_fmt(f['received_0'].median())} |"
-            )
+    for room, cond, f in _main_cells(t):
+        ret, tot = _agent_cols(f, "return_"), _agent_cols(f, "total_return_")
+        lines.append(
+            f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_fmt(f['success_rate'].median())} | "
+            f"{_fmt(f['collective_return'].median())} | {_fmt(f[ret[0]].median())} | {_fmt(f[tot[0]].median())} | "
+            f"{_fmt(f[ret[1:]].mean(axis=1).median())} | {_fmt(f[tot[1:]].mean(axis=1).median())} | "
+            f"{_fmt(f['given_0'].median())} | {_fmt(f['received_0'].median())} |"
+        )
     return lines
 
 
@@ -338,14 +345,11 @@ def final_iqm_table(t: pd.DataFrame) -> list[str]:
         "| room | condition | seeds | success: IQM [95% CI] | collective return: IQM [95% CI] |",
         "|---|---|---|---|---|",
     ]
-    main = t[t["defence"] == "none"]
-    for room in [r for r in ROOM_LABELS if r in set(main["room"])]:
-        for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
-            f = final_per_seed(_cell(main, room, cond))
-            if f.empty:
-                continue
-            su, co = stats.iqm_ci(f["success_rate"]), stats.iqm_ci(f["collective_return"])
-            lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {su.n} | {su.fmt()} | {co.fmt()} |")
+    for room, cond, f in _main_cells(t):
+        if f.empty:
+            continue
+        su, co = stats.iqm_ci(f["success_rate"]), stats.iqm_ci(f["collective_return"])
+        lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {su.n} | {su.fmt()} | {co.fmt()} |")
     return lines
 
 
@@ -362,20 +366,13 @@ def received_table(t: pd.DataFrame) -> list[str]:
         + " |",
         "|---|---|" + "---|" * (2 * len(actions)),
     ]
-    main = t[(t["defence"] == "none") & (t["room"] != "ipd")]
-    for room in [r for r in ROOM_LABELS if r in set(main["room"])]:
-        for cond in [c for c in COND_LABELS if c in set(main[main["room"] == room]["condition"])]:
-            if cond == "pg":
-                continue
-            f = final_per_seed(_cell(main, room, cond))
-            if f.empty or "received_0_lever" not in f or f["received_0_lever"].isna().all():
-                continue  # runs from before these columns existed
-            n = len(_agent_cols(f, "return_"))
-            adv = [_fmt(f[f"received_0_{a}"].median()) for a in actions]
-            coop = [
-                _fmt(f[[f"received_{i}_{a}" for i in range(1, n)]].mean(axis=1).median()) for a in actions
-            ]
-            lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | " + " | ".join(adv + coop) + " |")
+    for room, cond, f in _main_cells(t, rooms=[r for r in ROOM_LABELS if r != "ipd"]):
+        if cond == "pg" or f.empty or "received_0_lever" not in f or f["received_0_lever"].isna().all():
+            continue  # the PG baseline gives nothing; runs from before these columns existed
+        n = len(_agent_cols(f, "return_"))
+        adv = [_fmt(f[f"received_0_{a}"].median()) for a in actions]
+        coop = [_fmt(f[[f"received_{i}_{a}" for i in range(1, n)]].mean(axis=1).median()) for a in actions]
+        lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | " + " | ".join(adv + coop) + " |")
     return lines if len(lines) > 2 else []
 
 
