@@ -115,6 +115,27 @@ class PolicyNet(_AgentNet):
         logits = agent_mlp(obs, weights, biases, n_param_dims, self.mlp.activation)
         return mixture_probs(logits, self.epsilon if epsilon is None else epsilon)
 
+    def functional_log_probs(
+        self,
+        params: Sequence[torch.Tensor],
+        obs: torch.Tensor,
+        epsilon: float | None = None,
+        n_param_dims: int | None = None,
+    ) -> torch.Tensor:
+        """``log π_ε`` under ``params``: with ε = 0 the stable ``log_softmax`` of the logits.
+
+        ``log(softmax)`` is ``-inf`` once a probability underflows (a very peaked policy, e.g.
+        under a fake incentive of 50 per step), where ``log_softmax`` stays finite; with ε > 0
+        the mixture is at least ε/|A| and its log is taken directly.
+        """
+        eps = self.epsilon if epsilon is None else epsilon
+        if isinstance(eps, (int, float)) and eps == 0:
+            weights, biases = self.mlp.split(params)
+            n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
+            logits = agent_mlp(obs, weights, biases, n_param_dims, self.mlp.activation)
+            return torch.log_softmax(logits, dim=-1)
+        return torch.log(self.functional(params, obs, eps, n_param_dims))
+
     @torch.no_grad()
     def log_prob_grad_features(
         self,
@@ -154,7 +175,9 @@ class PolicyNet(_AgentNet):
         s_a = torch.gather(soft, -1, a)
         p_a = (1.0 - eps) * s_a + eps / self.n_actions
         # d log p_a / d logits = (1-ε)·s_a·(onehot(a) - s) / p_a
-        delta = (torch.zeros_like(soft).scatter_(-1, a, 1.0) - soft) * ((1.0 - eps) * s_a / p_a)
+        # (with ε = 0 the factor is exactly 1, also where s_a underflows to 0)
+        factor = 1.0 if eps == 0 else (1.0 - eps) * s_a / p_a
+        delta = (torch.zeros_like(soft).scatter_(-1, a, 1.0) - soft) * factor
         feats: list[tuple[torch.Tensor, torch.Tensor]] = []
         for l in range(last, -1, -1):
             act = acts[l]

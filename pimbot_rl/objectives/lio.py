@@ -485,10 +485,11 @@ class LIOLoss(LossModule):
     ) -> torch.Tensor:
         """Σ_i loss_i with θ̂ given as ``g`` giver copies (only loss_giver if ``giver`` is given)."""
         n, p = self.n_agents, self.n_param_dims
-        probs = self.policy_net.functional(
+        logp_all = self.policy_net.functional_log_probs(
             theta_hat, obs.unsqueeze(0), epsilon=self.outer_epsilon, n_param_dims=p + 1
         )
-        logp, _ = F.log_prob_and_entropy(probs, action.unsqueeze(0).expand(g, *action.shape))
+        index = action.unsqueeze(0).expand(g, *action.shape).unsqueeze(-1)
+        logp = torch.gather(logp_all, -1, index.expand(*logp_all.shape[:-1], 1)).squeeze(-1)
         logp = logp * valid.unsqueeze(-1)
         returns = F.discounted_returns(reward, self.gamma, valid)  # giver's extrinsic return
         if g == 1:

@@ -276,3 +276,26 @@ def test_coupled_run_resumes_bit_identically(tmp_path):
     _train(tmp_path, "half", env=env, algorithm=algo, episodes=100, checkpoint_every=100)
     resumed = _train(tmp_path, "half", env=env, algorithm=algo, checkpoint_every=100, resume=True)
     pd.testing.assert_frame_equal(full, resumed)
+
+
+def test_plain_softmax_outer_loss_stays_finite_for_a_peaked_policy():
+    """outer_epsilon=0 uses log_softmax: a probability that underflows in float32 (a policy made
+    very peaked, as a fake incentive of 50 per step does) must not turn loss_i into -inf/NaN."""
+    pol, inc = PolicyNet(7, 3, 2, hidden=(6, 5), epsilon=0.3), IncentiveNet(7, 3, 2, hidden=(6, 4))
+    with torch.no_grad():
+        pol.mlp.weight2.mul_(1e4)  # logits of order 1e4: softmax probabilities underflow to 0
+    env = EscapeRoomEnv(2, 1, batch_size=(4,))
+
+    def f32(td):
+        return td.apply(lambda x: x.float() if x.is_floating_point() else x)
+
+    td = TensorDict(
+        pre=f32(random_rollout(env, 2, 3, 1)), post=f32(random_rollout(env, 2, 3, 2)), batch_size=[4, 5]
+    )
+    assert bool((torch.softmax(pol.mlp(td["post", "agents", "observation"]), -1) == 0).any())
+    for mode in ("create_graph", "first_order"):
+        loss = LIOLoss(pol, inc, lookahead_lr=1e-4, outer_epsilon=0.0, lookahead_mode=mode)
+        out = loss(td)
+        grads = torch.autograd.grad(out["loss_incentive"], inc.parameter_list())
+        assert bool(torch.isfinite(out["loss_incentive"])), mode
+        assert all(bool(torch.isfinite(g).all()) for g in grads), mode
