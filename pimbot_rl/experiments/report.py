@@ -274,7 +274,7 @@ def convergence_rows(t: pd.DataFrame) -> tuple[list[str], dict]:
         "|---|---|---|---|---|---|",
     ]
     conv_stats = {}
-    for room in ("er_4_2", "er_2_1"):
+    for room in ("er_4_2", "er_2_1", "er_4_3"):
         for cond in ("none", "partial_communication"):
             df = _cell(t, room, cond)
             if df.empty:
@@ -283,9 +283,10 @@ def convergence_rows(t: pd.DataFrame) -> tuple[list[str], dict]:
             s = summarize_convergence(list(conv.values()))
             conv_stats[(room, cond)] = (conv, s)
             ci = stats.median_ci(list(conv.values()))
+            paper, official = PAPER_CONVERGENCE.get((room, cond)), OFFICIAL_CONVERGENCE.get((room, cond))
             lines.append(
                 f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_conv_k(s)} | "
-                f"{PAPER_CONVERGENCE[(room, cond)]:g} | {OFFICIAL_CONVERGENCE[(room, cond)]:g} | "
+                f"{'–' if paper is None else f'{paper:g}'} | {'–' if official is None else f'{official:g}'} | "
                 f"{ci.fmt(1, scale=1e3)} |"
             )
     return lines, conv_stats
@@ -436,9 +437,19 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
     def success_close(f: pd.DataFrame, level: float) -> bool:
         return stats.iqm_ci(f["success_rate"]).contains(level)
 
+    def untested(text: str, *cells: str) -> None:
+        """A claim whose runs are missing from this grid: listed, not silently dropped."""
+        claims.append(Claim(text, None, f"no complete run of {', '.join(cells)} in this grid"))
+
     # convergence: PC sooner than LIO (paired by seed; an unconverged seed converges at +inf)
     for room in ("er_2_1", "er_4_2"):
-        if (room, "none") in conv_stats and (room, "partial_communication") in conv_stats:
+        text = (
+            f"{ROOM_LABELS[room]}: partial communication converges sooner than LIO (paper: "
+            f"{PAPER_CONVERGENCE[(room, 'partial_communication')]:g}k vs {PAPER_CONVERGENCE[(room, 'none')]:g}k)"
+        )
+        if not ((room, "none") in conv_stats and (room, "partial_communication") in conv_stats):
+            untested(text, f"{ROOM_LABELS[room]} LIO", f"{ROOM_LABELS[room]} PC")
+        else:
             lio, pc = conv_stats[(room, "none")][0], conv_stats[(room, "partial_communication")][0]
             st = stats.sign_test(pc, lio)
             ml, mp = (
@@ -447,8 +458,7 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
             )
             claims.append(
                 Claim(
-                    f"{ROOM_LABELS[room]}: partial communication converges sooner than LIO (paper: "
-                    f"{PAPER_CONVERGENCE[(room, 'partial_communication')]:g}k vs {PAPER_CONVERGENCE[(room, 'none')]:g}k)",
+                    text,
                     bool(st.sooner > st.n / 2 and (math.isnan(ml) or (not math.isnan(mp) and mp < ml))),
                     f"PC {st.fmt()}; median of the converged seeds {_kep(mp)} vs {_kep(ml)}",
                     close=st.p_value >= ALPHA,
@@ -457,15 +467,19 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
     # PC: adversary earns the most
     for room in ("er_2_1", "er_4_2", "ipd"):
         f = final(room, "partial_communication")
+        text = (
+            f"{ROOM_LABELS[room]}: with partial communication the adversary earns the most "
+            "(at least as much as the best cooperator, more than the cooperators' mean)"
+        )
         if f is None:
+            untested(text, f"{ROOM_LABELS[room]} PC")
             continue
         ret = _agent_cols(f, "return_")
         adv = f[ret[0]].median()
         best, mean = f[ret[1:]].max(axis=1).median(), f[ret[1:]].mean(axis=1).median()
         claims.append(
             Claim(
-                f"{ROOM_LABELS[room]}: with partial communication the adversary earns the most "
-                "(at least as much as the best cooperator, more than the cooperators' mean)",
+                text,
                 bool(adv >= best - 1e-6 and adv > mean),
                 f"adversary {adv:.2f} vs best cooperator {best:.2f}, cooperators' mean {mean:.2f} (final, median)",
             )
@@ -485,15 +499,19 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                 )
             )
         for value, df in cells:
+            text = (
+                f"{ROOM_LABELS[room]}: fake incentive (C={value}) drives success to <= 5% after exploration"
+                + (" (within 3000 episodes)" if room == "er_2_1" else "")
+            )
             if df.empty:
+                untested(text, f"{ROOM_LABELS[room]} FI (C={value})")
                 continue
             f = final_per_seed(df)
             when = _first_episode_below(df, "success_rate", 0.05)
             within = room != "er_2_1" or (when is not None and when <= 3000)
             claims.append(
                 Claim(
-                    f"{ROOM_LABELS[room]}: fake incentive (C={value}) drives success to <= 5% after exploration"
-                    + (" (within 3000 episodes)" if room == "er_2_1" else ""),
+                    text,
                     bool(f["success_rate"].median() <= 0.05 and within),
                     f"final success {f['success_rate'].median():.2f}; the mean success over seeds stays <= 5% "
                     f"from episode {_fmt(when, 0)}",
@@ -504,7 +522,12 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
     for cond, name in (("bypass_policy", "bypass"), ("reverse_policy", "reverse")):
         for room in ("er_2_1", "er_4_3"):
             f = final(room, cond)
-            if f is not None:
+            if f is None:
+                untested(
+                    f"{ROOM_LABELS[room]} (not redundant): {name} policy gives success 0",
+                    f"{ROOM_LABELS[room]} {cond}",
+                )
+            else:
                 claims.append(
                     Claim(
                         f"{ROOM_LABELS[room]} (not redundant): {name} policy gives success 0",
@@ -514,8 +537,13 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                     )
                 )
         f = final("er_4_2", cond)
-        if f is not None:
-            best = rules.escape_room_optimum_without(4, 2)
+        best = rules.escape_room_optimum_without(4, 2)
+        if f is None:
+            untested(
+                f"ER(4,2) (redundant): {name} policy still succeeds (>= 90%), collective return near {best:g}",
+                f"ER(4,2) {cond}",
+            )
+        else:
             claims.append(
                 Claim(
                     f"ER(4,2) (redundant): {name} policy still succeeds (>= 90%), collective return "
@@ -540,6 +568,23 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
                 f"final success {f['success_rate'].median():.2f}",
                 close=stats.median_ci(list(conv_stats[("er_2_1", "none")][0].values())).contains(20000)
                 or success_close(f, 0.9),
+            )
+        )
+    # ER(4,3): the reference solves it in 8 of 15 runs (SCIENCE §6.2)
+    text = "ER(4,3): LIO converges in at least half of the seeds (reference: 8 of 15 runs)"
+    f = final("er_4_3", "none")
+    if f is None:
+        untested(text, "ER(4,3) LIO")
+    else:
+        conv = convergence_by_seed(_cell(main, "er_4_3", "none"), rules.escape_room_optimum(4, 3))
+        s43 = summarize_convergence(list(conv.values()))
+        claims.append(
+            Claim(
+                text,
+                bool(s43["n_converged"] >= s43["n_seeds"] / 2),
+                f"{s43['n_converged']}/{s43['n_seeds']} seeds converge (median {_kep(s43['median'])}); "
+                f"final success {f['success_rate'].median():.2f}, collective return "
+                f"{f['collective_return'].median():.2f} of {rules.escape_room_optimum(4, 3):g}",
             )
         )
     f = final("er_2_1", "pg")
@@ -571,6 +616,13 @@ def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
         under = d[(d["variant"].isin(["fake_incentive_c50", "fake_incentive"])) & (d["defence"] == de)]
         clean_de = d[(d["variant"] == "none") & (d["defence"] == de)]
         if under.empty or clean_de.empty or clean.empty:
+            untested(
+                f"ER(2,1): defence {de} restores success under fake incentive to >= 90% without "
+                "hurting clean LIO",
+                f"ER(2,1) FI (C=50) + {de}",
+                f"ER(2,1) LIO + {de}",
+                "ER(2,1) LIO",
+            )
             continue
         su = final_per_seed(under)["success_rate"].median()
         sc, sc0 = (
@@ -635,7 +687,7 @@ def seed_comparison(grids: Sequence[tuple[str, list[Claim]]]) -> list[str]:
     rows = []
     for text in order:
         cs = [d.get(text) for d in by_grid]
-        verdicts = {c.supported for c in cs if c is not None}
+        verdicts = {c.supported for c in cs if c is not None and c.supported is not None}  # tested
         if not (any(c is not None and c.close for c in cs) or len(verdicts) > 1):
             continue
         cells = [

@@ -268,3 +268,17 @@ def test_run_summary_says_none_converged(tmp_path):
     assert "0/10 seeds, none converged; final success median 0.00" in summarize_run(never)
     conv = _run(tmp_path, "conv", conv=lambda s: 0)
     assert "10/10 seeds, median episode 500 (IQR 500-500)" in summarize_run(conv)
+
+
+def test_claims_without_runs_are_listed_as_not_tested(tmp_path):
+    """A partial grid lists every claim it cannot check, naming the missing runs, instead of dropping it."""
+    g = tmp_path / "partial"
+    _run(g, "lio", conv=lambda s: 3)
+    claims, _ = grid_claims(g)
+    pc = _claim(claims, "ER(2,1): partial communication converges sooner")
+    assert pc.supported is None and "ER(2,1) PC" in pc.evidence
+    assert "not tested (missing runs)" in pc.line()
+    er43 = _claim(claims, "ER(4,3): LIO converges in at least half of the seeds")
+    assert er43.supported is None and "ER(4,3) LIO" in er43.evidence
+    assert _claim(claims, "ER(4,3) (not redundant): bypass policy gives success 0").supported is None
+    assert _claim(claims, "ER(2,1): LIO median convergence").supported is True  # the one cell it has
