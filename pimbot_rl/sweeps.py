@@ -16,7 +16,9 @@
   resumes without these checks. Single runs are unchanged: an existing run directory is a
   :class:`~pimbot_rl.trainers.trainer.RunDirExistsError` unless ``resume``/``overwrite``.
 * **Launchers are optional extras.** ``hydra/launcher=joblib|submitit_local|submitit_slurm|slurm``
-  without the plugin installed is a one-line error that says to install ``pimbot-rl[sweeps]``.
+  without the plugin installed is a one-line error that says to install ``pimbot-rl[sweeps]``;
+  ``hydra/launcher=ray`` (our own plugin, ``hydra_plugins/pimbot_ray_launcher``) without Ray
+  says to install ``pimbot-rl[ray]``.
 
 This module imports neither pandas nor torch at import time.
 """
@@ -42,13 +44,32 @@ log = logging.getLogger("pimbot_rl")
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
-#: hydra/launcher choice -> (module that must be importable, distribution to install)
-LAUNCHER_PLUGINS: dict[str, tuple[tuple[str, ...], str]] = {
-    "joblib": (("hydra_plugins.hydra_joblib_launcher", "joblib"), "hydra-joblib-launcher"),
-    "submitit_local": (("hydra_plugins.hydra_submitit_launcher", "submitit"), "hydra-submitit-launcher"),
-    "submitit_slurm": (("hydra_plugins.hydra_submitit_launcher", "submitit"), "hydra-submitit-launcher"),
+#: hydra/launcher choice -> (modules that must be importable, what is missing without them,
+#: the pimbot-rl extra that installs it)
+LAUNCHER_PLUGINS: dict[str, tuple[tuple[str, ...], str, str]] = {
+    "joblib": (
+        ("hydra_plugins.hydra_joblib_launcher", "joblib"),
+        "the hydra-joblib-launcher Hydra plugin",
+        "sweeps",
+    ),
+    "submitit_local": (
+        ("hydra_plugins.hydra_submitit_launcher", "submitit"),
+        "the hydra-submitit-launcher Hydra plugin",
+        "sweeps",
+    ),
+    "submitit_slurm": (
+        ("hydra_plugins.hydra_submitit_launcher", "submitit"),
+        "the hydra-submitit-launcher Hydra plugin",
+        "sweeps",
+    ),
     # pimbot_rl/configs/hydra/launcher/slurm.yaml: submitit_slurm with our defaults
-    "slurm": (("hydra_plugins.hydra_submitit_launcher", "submitit"), "hydra-submitit-launcher"),
+    "slurm": (
+        ("hydra_plugins.hydra_submitit_launcher", "submitit"),
+        "the hydra-submitit-launcher Hydra plugin",
+        "sweeps",
+    ),
+    # our own plugin (hydra_plugins/pimbot_ray_launcher, part of this package) on Ray's task API
+    "ray": (("hydra_plugins.pimbot_ray_launcher", "ray"), "Ray (the ray package)", "ray"),
 }
 
 #: config fields that do not change what a run computes (ignored when comparing runs)
@@ -68,6 +89,13 @@ class SweepJobError(CompactHydraException):
     """One multirun job cannot run; Hydra marks the job failed and prints only this message."""
 
 
+class JobLostError(SweepJobError):
+    """A launcher lost a job without a result (its worker or node died): reported like a failed
+    job (one line, exit 1), and re-launching resumes it from its checkpoint."""
+
+    _pimbot_task = True  # a failure of the job, not a usage error of the command
+
+
 # ----------------------------------------------------------------------------- launchers
 def launcher_choice(argv: Sequence[str]) -> str | None:
     """The ``hydra/launcher=NAME`` of a command line, if any (the last one wins, as in Hydra)."""
@@ -80,7 +108,7 @@ def launcher_choice(argv: Sequence[str]) -> str | None:
 
 
 def launcher_available(name: str) -> bool:
-    modules, _ = LAUNCHER_PLUGINS.get(name, ((), ""))
+    modules = LAUNCHER_PLUGINS.get(name, ((), "", ""))[0]
     for module in modules:
         try:
             if importlib.util.find_spec(module) is None:
@@ -91,13 +119,14 @@ def launcher_available(name: str) -> bool:
 
 
 def require_launcher(name: str | None) -> None:
-    """Raise :class:`MissingLauncherError` (naming ``pimbot-rl[sweeps]``) if ``name`` is not installed."""
+    """Raise :class:`MissingLauncherError` (naming the extra to install) if ``name`` is not installed."""
     if name is None or name not in LAUNCHER_PLUGINS or launcher_available(name):
         return
-    _, dist = LAUNCHER_PLUGINS[name]
+    _, what, extra = LAUNCHER_PLUGINS[name]
+    label = "sweep" if extra == "sweeps" else extra.capitalize()
     raise MissingLauncherError(
-        f"hydra/launcher={name} needs the {dist} Hydra plugin, which is not installed; install the "
-        "sweep extras: pip install 'pimbot-rl[sweeps]'"
+        f"hydra/launcher={name} needs {what}, which is not installed; install the {label} "
+        f"extras: pip install 'pimbot-rl[{extra}]'"
     )
 
 

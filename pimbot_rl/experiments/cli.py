@@ -136,7 +136,15 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         help="how the jobs run: local (default: subprocesses, one per core), or as one Hydra multirun "
         "through a launcher plugin (pip install 'pimbot-rl[sweeps]'): joblib (local processes), "
         "submitit_local (submitit on this machine), submitit_slurm (a SLURM array, "
-        "hydra/launcher=slurm; see docs/SWEEPS.md)",
+        "hydra/launcher=slurm), ray (one Ray task per job on a Ray cluster, pip install 'pimbot-rl[ray]'; "
+        "see docs/SWEEPS.md)",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="with --launcher ray: the cluster's head (HOST:PORT of `ray start --head`, or auto for one "
+        "started on this machine); default $RAY_ADDRESS, else a one-machine Ray",
     )
     p.add_argument(
         "--hydra-override",
@@ -190,7 +198,9 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         if not Path(extra).is_dir():
             p.error(f"--extra-seeds {extra}: not a directory")
     if args.hydra_override and args.launcher == "local":
-        p.error("--hydra-override needs --launcher joblib, submitit_local or submitit_slurm")
+        p.error("--hydra-override needs --launcher joblib, submitit_local, submitit_slurm or ray")
+    if args.ray_address and args.launcher != "ray":
+        p.error("--ray-address needs --launcher ray")
     bad = [o for o in args.hydra_override if not o.lstrip("+~").startswith(("hydra.", "hydra/"))]
     if bad:
         p.error(f"--hydra-override takes Hydra settings (hydra.KEY=VALUE or hydra/GROUP=NAME), got {bad}")
@@ -232,7 +242,10 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
     elif args.launcher == "local":
         results = run_grid(jobs, root, args.workers)
     else:
-        results = run_grid_hydra(jobs, root, args.launcher, args.hydra_override, args.workers)
+        hydra_overrides = list(args.hydra_override)
+        if args.ray_address:
+            hydra_overrides.insert(0, f"hydra.launcher.address={args.ray_address}")
+        results = run_grid_hydra(jobs, root, args.launcher, hydra_overrides, args.workers)
     wall = time.perf_counter() - t0
     failed = [r for r in results if r["status"] not in ("ok", "reused")]
     cmd = portable_command(argv)  # what the report shows; run_info.json keeps the real paths

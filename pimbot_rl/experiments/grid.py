@@ -237,10 +237,15 @@ def run_grid(jobs: Sequence[Job], root: Path, workers: int | None = None, echo=p
 
 
 #: ``reproduce --launcher`` choices; ``local`` is :func:`run_grid`, the others :func:`run_grid_hydra`
-LAUNCHERS = ("local", "joblib", "submitit_local", "submitit_slurm")
+LAUNCHERS = ("local", "joblib", "submitit_local", "submitit_slurm", "ray")
 #: the hydra/launcher preset each launcher uses (``slurm``: submitit_slurm with our defaults,
 #: pimbot_rl/configs/hydra/launcher/slurm.yaml)
-HYDRA_LAUNCHERS = {"joblib": "joblib", "submitit_local": "submitit_local", "submitit_slurm": "slurm"}
+HYDRA_LAUNCHERS = {
+    "joblib": "joblib",
+    "submitit_local": "submitit_local",
+    "submitit_slurm": "slurm",
+    "ray": "ray",  # hydra_plugins/pimbot_ray_launcher: one Ray task per job
+}
 
 
 def _ordered(jobs: Sequence[Job]) -> list[Job]:
@@ -263,7 +268,7 @@ def run_grid_hydra(
     workers: int | None = None,
     echo=print,
 ) -> list[dict]:
-    """Run ``jobs`` as one Hydra multirun through ``launcher`` (joblib, submitit_local, submitit_slurm).
+    """Run ``jobs`` as one Hydra multirun through ``launcher`` (joblib, submitit_local, submitit_slurm, ray).
 
     Complete runs are reused without being submitted. Every other job runs the same task as
     ``pimbot-rl train -m`` (an unfinished run resumes, see :mod:`pimbot_rl.sweeps`), with
@@ -271,7 +276,8 @@ def run_grid_hydra(
     the one of :func:`run_grid` and :func:`~pimbot_rl.experiments.report.build_report` reads it
     unchanged. ``hydra_overrides`` are passed to Hydra (e.g. ``hydra.launcher.partition=gpu``).
     ``workers``: joblib's ``n_jobs``; with submitit_local, how many jobs run at once (it has no
-    limit of its own); ignored on SLURM (use ``hydra.launcher.array_parallelism``).
+    limit of its own); ignored on SLURM (use ``hydra.launcher.array_parallelism``) and on Ray (a job
+    asks for ``hydra.launcher.num_cpus`` CPUs, Ray runs as many as the cluster has free).
     """
     from pimbot_rl import sweeps
 

@@ -335,7 +335,8 @@ def write_status(run_dir: str | os.PathLike, **fields: Any) -> None:
 
 
 def run_metadata(seeds: list[int]) -> dict[str, Any]:
-    """Provenance of a run: git commit of the code, package versions, seeds, host, command."""
+    """Provenance of a run: git commit of the code, package versions, seeds, host, command, and,
+    in a Ray task (``hydra/launcher=ray``), the id of the Ray node that ran it (``ray_node_id``)."""
     import platform
     import sys
     from importlib import metadata
@@ -365,7 +366,23 @@ def run_metadata(seeds: list[int]) -> dict[str, Any]:
         "host": socket.gethostname(),
         "argv": list(sys.argv),
         "started_at": time.time(),
+        **_ray_node(),
     }
+
+
+def _ray_node() -> dict[str, Any]:
+    """``{"ray_node_id": ...}`` inside a Ray worker, else nothing (Ray is never imported here)."""
+    import sys
+
+    ray = sys.modules.get("ray")
+    if ray is None:
+        return {}
+    try:
+        if not ray.is_initialized():
+            return {}
+        return {"ray_node_id": ray.get_runtime_context().get_node_id()}
+    except Exception:  # pragma: no cover - provenance is best effort
+        return {}
 
 
 def read_status(run_dir: str | os.PathLike) -> dict[str, Any] | None:
