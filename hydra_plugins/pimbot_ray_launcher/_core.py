@@ -124,7 +124,9 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
                 try:
                     returns[i] = ray.get(ref)
                 except RayError as err:  # the task died with its worker or node
-                    reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    # Ray's first sentence says what happened (the rest: where to look)
+                    text = str(err).strip()
+                    reason = text.splitlines()[0].split(". ")[0] if text else type(err).__name__
                     lost = JobLostError(
                         f"job #{initial_job_idx + i} ({' '.join(filter_overrides(overrides))}) was lost: "
                         f"{type(err).__name__}: {reason}; re-launch the sweep to resume it"

@@ -33,7 +33,7 @@ from pimbot_rl import sweeps
 from pimbot_rl.experiments.aggregate import collect
 from pimbot_rl.utils import pid_alive
 
-pytestmark = pytest.mark.skipif(
+needs_ray = pytest.mark.skipif(
     not sweeps.launcher_available("ray"),
     reason="ray is not installed (the Ray extra: pip install 'pimbot-rl[ray]')",
 )
@@ -149,6 +149,7 @@ def train(cluster: Cluster, *args: str, cwd: Path, timeout: float = 300) -> subp
     )
 
 
+@needs_ray
 def test_a_multirun_on_two_ray_nodes_runs_jobs_on_both_and_aggregates(cluster, tmp_path, capsys):
     from pimbot_rl.cli import main
 
@@ -192,6 +193,7 @@ def _status(run_dir: Path) -> dict:
         return {}
 
 
+@needs_ray
 def test_a_job_killed_with_its_ray_node_resumes_on_the_head_bit_identically(cluster, tmp_path, capsys):
     """SIGKILL the worker node's raylet during a job: the multirun reports the job lost; the
     same multirun, re-launched (without the worker-only resource), finishes it on the head
@@ -229,7 +231,9 @@ def test_a_job_killed_with_its_ray_node_resumes_on_the_head_bit_identically(clus
             parent.kill()
             parent.wait()
     assert parent.returncode == 1, out[-3000:]
-    assert "was lost" in out, out[-3000:]
+    lost = [line for line in out.splitlines() if "was lost" in line]
+    assert lost, out[-3000:]
+    print("the multirun reported:", lost[-1])  # shown with pytest -s
     _wait(lambda: not pid_alive(job_pid), "the job's process to die with its node", timeout=60)
     status = _status(run_dir)
     assert status["status"] == "running" and 0 < status["episode"] < 1500  # what the kill left
@@ -243,3 +247,51 @@ def test_a_job_killed_with_its_ray_node_resumes_on_the_head_bit_identically(clus
     proc = train(cluster, *job, f"run_dir={reference}", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (run_dir / "eval.csv").read_bytes() == (reference / "eval.csv").read_bytes()
+
+
+@needs_ray
+def test_reproduce_dispatches_the_grid_to_the_ray_cluster(cluster, tmp_path):
+    out = tmp_path / "grid"
+    cmd = [sys.executable, "-m", "pimbot_rl.cli", "reproduce", "--launcher", "ray"]
+    cmd += ["--ray-address", cluster.address, "--out", str(out), "--report-dir", str(tmp_path / "report")]
+    cmd += ["--rooms", "er_2_1", "--conditions", "none", "--no-defences", "--no-baseline"]
+    cmd += ["--episodes", "100", "--seeds", "1", "--algorithm", "lio"]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=cluster.env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "[1/1] er_2_1__none: ok" in proc.stdout
+    run_dir = out / "runs" / "er_2_1__none"  # the layout of --launcher local
+    meta = json.loads((run_dir / "meta.json").read_text())
+    assert meta["ray_node_id"] in (cluster.head_node_id, cluster.worker_node_id)
+    assert "launcher: ray" in (tmp_path / "report" / "REPORT.md").read_text()
+    proc = subprocess.run(cmd, cwd=tmp_path, env=cluster.env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "[1/1] er_2_1__none: reused" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_without_ray_the_ray_launcher_is_a_one_line_error(monkeypatch, capsys):
+    from pimbot_rl.cli import main
+
+    monkeypatch.setattr(sweeps, "launcher_available", lambda name: False)
+    for argv in (
+        ["train", "-m", "seed=0,1", "hydra/launcher=ray"],
+        ["reproduce", "--launcher", "ray", "--out", "/nonexistent/x"],  # argparse: usage, then the error
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert "hydra/launcher=ray needs Ray" in err[-1] and "pip install 'pimbot-rl[ray]'" in err[-1], err
+        assert argv[0] != "train" or len(err) == 1, err
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "--ray-address", "127.0.0.1:1", "--out", "/nonexistent/x"])
+    assert exc.value.code == 2 and "--ray-address needs --launcher ray" in capsys.readouterr().err
+
+
+def test_the_ray_plugin_is_found_by_hydra_without_importing_ray():
+    code = (
+        "import sys; from hydra.core.plugins import Plugins; from hydra.plugins.launcher import Launcher; "
+        "names = [c.__module__ + '.' + c.__name__ for c in Plugins.instance().discover(Launcher)]; "
+        "assert 'hydra_plugins.pimbot_ray_launcher.ray_launcher.RayLauncher' in names, names; "
+        "assert 'ray' not in sys.modules; print('ok')"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
