@@ -172,6 +172,13 @@ def test_a_multirun_on_two_ray_nodes_runs_jobs_on_both_and_aggregates(cluster, t
         code = int(exc.code or 0)
     out = capsys.readouterr().out
     assert code == 0 and "4 runs found, 4 complete" in out, out
+    # re-launching skips the complete runs (the decision of pimbot_rl.sweeps, inside each job)
+    before = {p: p.read_bytes() for p in sweep_dir.glob("*/eval.csv")}
+    proc = train(cluster, *args, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    logs = "".join(log.read_text() for log in sweep_dir.glob("*/*.log"))  # each job's Hydra log
+    assert logs.count("already holds a complete run") == 4, proc.stdout[-3000:]
+    assert {p: p.read_bytes() for p in sweep_dir.glob("*/eval.csv")} == before
 
 
 def _wait(predicate, what: str, timeout: float = 180, proc: subprocess.Popen | None = None):
