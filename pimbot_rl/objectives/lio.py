@@ -220,7 +220,8 @@ class LIOLoss(LossModule):
             )
         if incentive_update not in INCENTIVE_UPDATES:
             raise ValueError(f"incentive_update must be 'own' or 'coupled', got {incentive_update!r}")
-        n_agents = find_submodule(actor_network, PolicyNet).n_agents
+        policy_net: PolicyNet = find_submodule(actor_network, PolicyNet)
+        n_agents = policy_net.n_agents
         if incentive_update == "coupled":
             if lookahead_mode != "create_graph" and n_agents > 2:
                 raise ValueError(
@@ -248,7 +249,7 @@ class LIOLoss(LossModule):
         F.check_coefficients(
             lookahead_lr=lookahead_lr, gamma=gamma, entropy_coeff=entropy_coeff, cost_coeff=cost_coeff
         )
-        self.policy_net: PolicyNet = find_submodule(actor_network, PolicyNet)
+        self.policy_net = policy_net
         self.incentive_net: IncentiveNet = find_submodule(incentive_network, IncentiveNet)
         if self.policy_net.n_agents != self.incentive_net.n_agents:
             raise ValueError(
