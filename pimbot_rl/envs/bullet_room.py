@@ -106,6 +106,7 @@ from torchrl.envs.utils import step_mdp
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
 from pimbot_rl.envs.common import GameCore, SocialDilemmaEnv, State, StepOutput, _check_int
+from pimbot_rl.envs.games import ESCAPE_ROOM
 
 __all__ = ["BulletEscapeRoomCore", "BulletEscapeRoomEnv", "RoomLayout", "record_episode"]
 
@@ -244,7 +245,8 @@ class BulletEscapeRoomCore(GameCore):
     """
 
     n_actions = rules.N_POSITIONS
-    stay_action = rules.START
+    game = ESCAPE_ROOM
+    stay_action = ESCAPE_ROOM.stay_action
 
     def __init__(
         self,

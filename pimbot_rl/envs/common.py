@@ -26,6 +26,7 @@ from torchrl.envs import EnvBase
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
+from pimbot_rl.envs.games import Game
 
 State = dict[str, torch.Tensor]
 
@@ -53,6 +54,8 @@ class GameCore(abc.ABC):
     obs_dim: int
     max_steps: int
     stay_action: int | None = None
+    #: the game this core plays (its capabilities: action names, stay action, metrics per round)
+    game: Game
     #: whether the observations depend on the incentives (Escape Room's running "total given");
     #: if not, a trainer may skip computing incentives while it only needs the moves
     observes_incentive: bool = True

@@ -35,6 +35,7 @@ from torchrl.data import Categorical, Unbounded
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
 from pimbot_rl.envs.common import GameCore, SocialDilemmaEnv, State, StepOutput, _check_int
+from pimbot_rl.envs.games import ESCAPE_ROOM
 
 
 class EscapeRoomCore(GameCore):
@@ -52,7 +53,8 @@ class EscapeRoomCore(GameCore):
     """
 
     n_actions = rules.N_POSITIONS
-    stay_action = rules.START
+    game = ESCAPE_ROOM
+    stay_action = ESCAPE_ROOM.stay_action
 
     def __init__(self, n_agents: int, min_at_lever: int, max_steps: int = 5, randomize: bool = False):
         rules.validate_escape_room(n_agents, min_at_lever)

@@ -31,6 +31,7 @@ from torchrl.data import Categorical
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
 from pimbot_rl.envs.common import GameCore, SocialDilemmaEnv, State, StepOutput, _check_int
+from pimbot_rl.envs.games import IPD
 
 
 class IPDCore(GameCore):
@@ -48,7 +49,8 @@ class IPDCore(GameCore):
     n_agents = 2
     n_actions = 2
     obs_dim = rules.IPD_N_STATES
-    stay_action = None  # the IPD has no "do nothing" move
+    game = IPD
+    stay_action = IPD.stay_action  # the IPD has no "do nothing" move
     observes_incentive = False
 
     def __init__(self, max_steps: int = 5):

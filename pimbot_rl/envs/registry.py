@@ -9,9 +9,11 @@ import torch
 
 from pimbot_rl.envs.common import GameCore, SocialDilemmaEnv
 from pimbot_rl.envs.escape_room import EscapeRoomCore, EscapeRoomEnv
+from pimbot_rl.envs.games import KIND_GAMES
 from pimbot_rl.envs.ipd import IPDCore, IteratedPrisonersDilemmaEnv
 
-KINDS = ("escape_room", "ipd", "bullet_escape_room")
+#: the env kinds (one list: :data:`pimbot_rl.envs.games.KIND_GAMES`)
+KINDS = tuple(KIND_GAMES)
 
 
 def make_core(

@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pimbot_rl.envs import rules
+from pimbot_rl.envs.games import Game, game_of
+from pimbot_rl.envs.registry import KINDS as ENV_KINDS
 
-ENV_KINDS = ("escape_room", "ipd", "bullet_escape_room")
 ALGORITHMS = ("lio", "pg")
 LOOKAHEAD_MODES = ("first_order", "create_graph", "auto")
 LOGGERS = ("csv", "wandb")
@@ -48,7 +49,13 @@ class EnvConfig:
 
     @property
     def game(self) -> str:
-        return "ipd" if self.kind == "ipd" else "escape_room"
+        """The name of the game this kind plays (``escape_room`` or ``ipd``)."""
+        return self.game_info.name
+
+    @property
+    def game_info(self) -> Game:
+        """The :class:`~pimbot_rl.envs.games.Game` this kind plays (its capabilities)."""
+        return game_of(self.kind)
 
     def registry_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :func:`~pimbot_rl.envs.registry.make_core` / ``make_env``."""
@@ -210,9 +217,12 @@ class TrainConfig:
             raise ConfigError(f"env.name: expected a non-empty string, got {e.name!r}")
         _choice("env.kind", e.kind, ENV_KINDS)
         _int("env.max_steps", e.max_steps, 1)
-        if e.kind == "ipd":
-            if e.n_agents != 2:
-                raise ConfigError(f"env.n_agents: the IPD has exactly 2 agents, got {e.n_agents}")
+        fixed = game_of(e.kind).fixed_n_agents
+        if fixed is not None:
+            if e.n_agents != fixed:
+                raise ConfigError(
+                    f"env.n_agents: the {e.game.upper()} has exactly {fixed} agents, got {e.n_agents}"
+                )
         else:
             _int("env.n_agents", e.n_agents, 2)
             _int("env.min_at_lever", e.min_at_lever, 1)

@@ -41,17 +41,15 @@ from tensordict import TensorDictBase
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
+from pimbot_rl.envs.games import GAMES, game_of
 
 #: the actions of each game by index, as the ``received_<i>_<action>`` columns name them
-ACTION_NAMES: dict[str, tuple[str, ...]] = {
-    "escape_room": ("lever", "start", "door"),  # rules.LEVER, rules.START, rules.DOOR
-    "ipd": ("coop", "defect"),  # rules.COOPERATE, rules.DEFECT
-}
+ACTION_NAMES: dict[str, tuple[str, ...]] = {name: g.action_names for name, g in GAMES.items()}
 
 
 def action_names(game: str) -> tuple[str, ...]:
-    """The action names of ``game`` in action-index order (``"escape_room"`` or ``"ipd"``)."""
-    return ACTION_NAMES["ipd" if game == "ipd" else "escape_room"]
+    """The action names of ``game`` (a game or an env kind) in action-index order."""
+    return game_of(game).action_names
 
 
 def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dict[str, torch.Tensor]:
@@ -83,8 +81,9 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
     reward = td.get(("next", *keys.REWARD)).squeeze(-1)  # [*P, *E, T, N]
     n = reward.shape[-1]
     mask = valid.unsqueeze(-1)
+    info = game_of(game)
     per_step_norm: torch.Tensor | float = 1.0
-    if game == "ipd":
+    if info.per_round:
         # LIO reports IPD per round: episode sums divided by the episode length
         per_step_norm = valid.sum(-1, keepdim=True).clamp(min=1).unsqueeze(-1)
 
@@ -96,7 +95,7 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
     out["collective_return"] = ret.sum(-1)
     length = valid.sum(-1)
     out["steps"] = ep_mean(length)
-    if game == "ipd":
+    if info.success_rule == "mutual_cooperation":
         action = td.get(keys.ACTION)
         cc = ((action == rules.COOPERATE).all(-1).float() * valid).sum(-1) / length.clamp(min=1)
         out["success_rate"] = ep_mean(cc)
@@ -124,7 +123,7 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
         "given": given,
         "received": received,
     }
-    if game == "ipd":
+    if "coop" in info.per_agent_columns:
         coop = ((action == rules.COOPERATE).float() * mask).sum(-2) / length.clamp(min=1).unsqueeze(-1)
         per_agent["coop"] = ep_mean(coop)
     else:

@@ -101,15 +101,15 @@ def metric_columns(game: str, n_agents: int, extras: Sequence[str] = ()) -> list
         >>> metric_columns("ipd", 2)[-4:]
         ['received_0_coop', 'received_0_defect', 'received_1_coop', 'received_1_defect']
     """
-    from pimbot_rl.trainers.metrics import action_names
+    from pimbot_rl.envs.games import game_of
 
     cols = ["episode", "seed", "collective_return", "success_rate", "steps", "epsilon"]
     per_agent = ["return", "total_return", "given", "received"]
-    per_agent += ["coop"] if game == "ipd" else ["lever", "door"]
+    per_agent += list(game_of(game).per_agent_columns)
     per_agent += list(extras)
     for name in per_agent:
         cols += [f"{name}_{i}" for i in range(n_agents)]
-    cols += [f"received_{i}_{a}" for i in range(n_agents) for a in action_names(game)]
+    cols += [f"received_{i}_{a}" for i in range(n_agents) for a in game_of(game).action_names]
     return cols
 
 
