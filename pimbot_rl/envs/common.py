@@ -87,10 +87,7 @@ class GameCore(abc.ABC):
         The default draws a fresh state and keeps the old one where ``mask`` is false; cores
         with external state (the pybullet room) override it to touch only the masked episodes.
         """
-        fresh = self.initial_state(batch_shape, device, generator)
-        if state is None or mask is None:
-            return fresh
-        return {k: torch.where(_mask_like(mask, v), fresh[k], v) for k, v in state.items()}
+        return masked_reset(self.initial_state(batch_shape, device, generator), state, mask)
 
     def extra_specs(self) -> dict[Any, Any]:
         """Specs (unbatched) of the extra outputs, keyed by nested tensordict key."""
@@ -111,6 +108,25 @@ def _check_int(name: str, value: Any, minimum: int) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return value
+
+
+def masked_reset(fresh: State, state: State | None, mask: torch.Tensor | None) -> State:
+    """``fresh`` where ``mask`` (``[*B]`` bool) is true, ``state`` elsewhere; ``fresh`` if either is None.
+
+    The one copy of the partial-reset rule: :meth:`GameCore.reset` applies it to a fresh
+    :meth:`~GameCore.initial_state`, the robot room to the abstract part of its state.
+
+    Examples:
+        >>> import torch
+        >>> old = {"t": torch.tensor([3, 4]), "x": torch.ones(2, 2)}
+        >>> new = masked_reset({"t": torch.zeros(2, dtype=torch.int64), "x": torch.zeros(2, 2)}, old,
+        ...                    torch.tensor([True, False]))
+        >>> new["t"].tolist(), new["x"].tolist()
+        ([0, 4], [[0.0, 0.0], [1.0, 1.0]])
+    """
+    if state is None or mask is None:
+        return fresh
+    return {k: torch.where(_mask_like(mask, v), fresh[k], v) for k, v in state.items()}
 
 
 def _mask_like(mask: torch.Tensor, value: torch.Tensor) -> torch.Tensor:

@@ -28,6 +28,7 @@ Version History:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torchrl.data import Categorical, Unbounded
@@ -135,6 +136,8 @@ class EscapeRoomEnv(SocialDilemmaEnv):
         validate_inputs: check the shape, dtype and range of actions and incentives on every
             step (default ``True``); a wrong action raises :class:`ValueError`, it is never
             clipped.
+        **options: keyword options of :attr:`core_class` (the abstract room has none; the
+            robot room's are its physics).
 
     Examples:
         >>> import torch
@@ -150,6 +153,8 @@ class EscapeRoomEnv(SocialDilemmaEnv):
     """
 
     core: EscapeRoomCore
+    #: the dynamics this env wraps (a subclass of :class:`EscapeRoomCore`: the robot room's)
+    core_class: type[EscapeRoomCore] = EscapeRoomCore
 
     def __init__(
         self,
@@ -161,8 +166,9 @@ class EscapeRoomEnv(SocialDilemmaEnv):
         device: torch.device | str = "cpu",
         *,
         validate_inputs: bool = True,
+        **options: Any,
     ) -> None:
-        core = EscapeRoomCore(n_agents, min_at_lever, max_steps, randomize)
+        core = self.core_class(n_agents, min_at_lever, max_steps, randomize, **options)
         super().__init__(core, batch_size=batch_size, device=device, validate_inputs=validate_inputs)
         self.min_at_lever = min_at_lever
         self.randomize = core.randomize
@@ -172,9 +178,13 @@ class EscapeRoomEnv(SocialDilemmaEnv):
         """Global optimum of the collective extrinsic return of this room."""
         return self.core.optimum
 
+    def _repr_options(self) -> str:
+        """What ``repr`` shows of the core's options, as ``"name=value, "`` (none here)."""
+        return ""
+
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(n_agents={self.n_agents}, min_at_lever={self.min_at_lever}, "
             f"max_steps={self.max_steps}, randomize={self.randomize}, "
-            f"batch_size={tuple(self.batch_size)})"
+            f"{self._repr_options()}batch_size={tuple(self.batch_size)})"
         )
