@@ -25,7 +25,7 @@ __all__ = [
 def __getattr__(name: str):
     # The pybullet room is imported lazily so that the abstract envs never pay for pybullet.
     if name in ("BulletEscapeRoomEnv", "BulletEscapeRoomCore"):
-        from pimbot_rl.envs import bullet_room
+        from pimbot_rl.envs import bullet
 
-        return getattr(bullet_room, name)
+        return getattr(bullet, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

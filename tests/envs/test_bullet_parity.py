@@ -21,7 +21,7 @@ pytestmark = pytest.mark.skipif(
 from pimbot_rl import keys  # noqa: E402
 from pimbot_rl.envs import EscapeRoomEnv  # noqa: E402
 
-BulletEscapeRoomEnv = pytest.importorskip("pimbot_rl.envs.bullet_room").BulletEscapeRoomEnv
+BulletEscapeRoomEnv = pytest.importorskip("pimbot_rl.envs.bullet").BulletEscapeRoomEnv
 
 ROOMS = [(2, 1), (3, 2)]
 LAYOUTS = ["lanes", "triangle"]

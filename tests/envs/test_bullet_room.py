@@ -1,4 +1,4 @@
-"""Unit tests of the pybullet Escape Room (pimbot_rl/envs/bullet_room.py).
+"""Unit tests of the pybullet Escape Room (pimbot_rl/envs/bullet/).
 
 Small rooms and few steps throughout: one moving step costs ~5 ms of wall time per room.
 """
@@ -19,10 +19,13 @@ pytestmark = pytest.mark.skipif(
 from pimbot_rl import keys  # noqa: E402
 from pimbot_rl.envs import EscapeRoomEnv, rules  # noqa: E402
 
-bullet_room = pytest.importorskip("pimbot_rl.envs.bullet_room")
-BulletEscapeRoomCore = bullet_room.BulletEscapeRoomCore
-BulletEscapeRoomEnv = bullet_room.BulletEscapeRoomEnv
-record_episode = bullet_room.record_episode
+bullet = pytest.importorskip("pimbot_rl.envs.bullet")
+from pimbot_rl.envs.bullet import layout  # noqa: E402
+from pimbot_rl.envs.bullet.recording import has_ffmpeg  # noqa: E402
+
+BulletEscapeRoomCore = bullet.BulletEscapeRoomCore
+BulletEscapeRoomEnv = bullet.BulletEscapeRoomEnv
+record_episode = bullet.record_episode
 
 CPU = torch.device("cpu")
 
@@ -39,12 +42,12 @@ def _act(env, td, action):
 
 # --------------------------------------------------------------------------- the robot
 def test_urdf_ships_with_the_package_and_matches_the_controller_constants():
-    path = bullet_room.robot_urdf_path()
+    path = layout.robot_urdf_path()
     assert path.is_file() and path.suffix == ".urdf"
     core = BulletEscapeRoomCore(2, 1)
     core.reset(None, None, CPU, None, torch.Size([]))
-    c, body = core._client, core._robot_ids[0]
-    names = [c.getJointInfo(body, j)[1].decode() for j in core._wheels]
+    c, body = core.world.client, core.world.robot_ids[0]
+    names = [c.getJointInfo(body, j)[1].decode() for j in core.world.wheels]
     assert names == ["left_wheel_joint", "right_wheel_joint"]
     # wheel radius, track and body radius used by the controller are those of the URDF
     import xml.etree.ElementTree as ET
@@ -55,15 +58,15 @@ def test_urdf_ships_with_the_package_and_matches_the_controller_constants():
         for link in robot.iter("link")
         if link.find("collision/geometry/cylinder") is not None
     }
-    assert radius["left_wheel"] == radius["right_wheel"] == bullet_room.WHEEL_RADIUS
-    assert radius["base_link"] == bullet_room.ROBOT_RADIUS
+    assert radius["left_wheel"] == radius["right_wheel"] == layout.WHEEL_RADIUS
+    assert radius["base_link"] == layout.ROBOT_RADIUS
     y = {j.get("name"): float(j.find("origin").get("xyz").split()[1]) for j in robot.iter("joint")}
-    assert y["left_wheel_joint"] - y["right_wheel_joint"] == pytest.approx(bullet_room.WHEEL_TRACK)
+    assert y["left_wheel_joint"] - y["right_wheel_joint"] == pytest.approx(layout.WHEEL_TRACK)
     total_mass = sum(c.getDynamicsInfo(body, j)[0] for j in range(-1, c.getNumJoints(body)))
     assert 0.8 < total_mass < 1.3  # TurtleBot3 Burger: 1 kg
     # a parked robot rests at the spawn height
     z = c.getBasePositionAndOrientation(body)[0][2]
-    assert z == pytest.approx(bullet_room._SPAWN_HEIGHT, abs=1e-3)
+    assert z == pytest.approx(layout.SPAWN_HEIGHT, abs=1e-3)
 
 
 # ------------------------------------------------------------------------------- specs
@@ -177,14 +180,14 @@ def test_partial_reset_teleports_only_the_masked_rooms():
     td = env.reset()
     _, nxt = _act(env, td, [[0, 0], [2, 1], [0, 0]])
     before = env.state
-    poses = env.core._local_poses().copy()
+    poses = env.core.world.local_poses().copy()
     reset_td = nxt.clone()
     reset_td.set(keys.RESET, torch.tensor([[True], [False], [False]]))
     out = env.reset(reset_td)
     after = env.state
     assert out[keys.POSITION].tolist() == [[1, 1], [2, 1], [0, 0]]
     assert out[keys.STEP_COUNT].flatten().tolist() == [0, 1, 1]
-    new_poses = env.core._local_poses()
+    new_poses = env.core.world.local_poses()
     start = env.core.layout.slot[rules.START]
     np.testing.assert_allclose(new_poses[0, :, :2], start, atol=1e-6)
     np.testing.assert_array_equal(new_poses[1:], poses[1:])  # untouched rooms did not move
@@ -227,7 +230,7 @@ def test_core_supports_two_dimensional_batches_like_a_trainer_uses():
     core = BulletEscapeRoomCore(2, 1)
     gen = torch.Generator().manual_seed(0)
     state = core.reset(None, None, CPU, gen, torch.Size([2, 3]))
-    assert core._n_rooms == 6 and state["position"].shape == (2, 3, 2)
+    assert core.world.n_rooms == 6 and state["position"].shape == (2, 3, 2)
     action = torch.tensor([[0, 2], [1, 1], [2, 0]]).expand(2, 3, 2)
     state, out = core.step(state, action, torch.zeros(2, 3, 2, 2))
     assert out.reward.shape == (2, 3, 2) and out.terminated.shape == (2, 3)
@@ -236,7 +239,7 @@ def test_core_supports_two_dimensional_batches_like_a_trainer_uses():
     assert core.observe(state).shape == (2, 3, 2, 7)
     # a reset with another batch shape rebuilds the world
     state = core.reset(None, None, CPU, gen, torch.Size([4]))
-    assert core._n_rooms == 4 and state["t"].shape == (4,)
+    assert core.world.n_rooms == 4 and state["t"].shape == (4,)
 
 
 def test_randomize_draws_like_the_abstract_env_and_places_robots_there():
@@ -246,13 +249,13 @@ def test_randomize_draws_like_the_abstract_env_and_places_robots_there():
     ref.set_seed(7)
     pos, ref_pos = env.reset()[keys.POSITION], ref.reset()[keys.POSITION]
     assert torch.equal(pos, ref_pos) and len(set(pos.flatten().tolist())) > 1
-    local = env.core._local_poses()[..., :2]
+    local = env.core.world.local_poses()[..., :2]
     assert np.array_equal(env.core.layout.zone_of(local), pos.numpy())
 
 
 def test_two_envs_coexist_in_one_process():
     a, b = BulletEscapeRoomEnv(2, 1), BulletEscapeRoomEnv(2, 1)
-    assert a.core._client._client != b.core._client._client
+    assert a.core.world.client._client != b.core.world.client._client
     ta, tb = a.reset(), b.reset()
     _, na = _act(a, ta, [0, 2])
     _, nb = _act(b, tb, [1, 1])
@@ -290,7 +293,7 @@ def test_record_episode_writes_a_gif(tmp_path):
     assert path.is_file()
     with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
         record_episode(env, [[0, 2]], tmp_path / "ep.avi")
-    if not bullet_room._has_ffmpeg():
+    if not has_ffmpeg():
         with pytest.warns(UserWarning, match="GIF instead"):
             path = record_episode(env, [[0, 2]], tmp_path / "ep.mp4", width=32, height=24)
         assert path.suffix == ".gif" and path.is_file()

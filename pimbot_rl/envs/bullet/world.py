@@ -1,0 +1,291 @@
+"""The physical world of a batch of robot rooms: one private pybullet client, ``B`` rooms.
+
+``B`` rooms live side by side in *one* pybullet client (``DIRECT`` mode, private, so several
+worlds coexist in a process): a grid of walled rooms, each with its floor, its three coloured
+zones, a door panel in the wall behind the door zone, and ``N`` robots
+(``assets/diffbot.urdf``). :class:`BulletWorld` builds that world, teleports robots, reads
+their poses, puts them to sleep and wakes them, colours the doors and renders a room. It
+knows nothing of the game's rules (:mod:`.core`) or of how the robots drive
+(:mod:`.controller`).
+
+Physics
+    10 solver iterations that always all run, deterministic overlapping pairs, and the time
+    step of the core (1/20 s by default). A robot that is put to sleep is skipped by Bullet
+    until a command or a collision wakes it, so a room's outcome does not depend on the other
+    rooms of the batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet
+from pybullet_utils import bullet_client
+
+from pimbot_rl.envs import rules
+from pimbot_rl.envs.bullet.layout import (
+    SPAWN_HEIGHT,
+    WALL_THICKNESS,
+    WHEEL_RADIUS,
+    RoomLayout,
+    robot_urdf_path,
+)
+
+_SLEEP_THRESHOLD = 0.1
+_WALL_HEIGHT = 0.2
+_ROOM_GAP = 0.3
+_ZONE_COLOURS = ((0.85, 0.25, 0.2, 1.0), (0.55, 0.6, 0.7, 1.0), (0.2, 0.7, 0.3, 1.0))
+_DOOR_CLOSED = (0.6, 0.15, 0.1, 1.0)
+_DOOR_OPEN = (0.3, 0.95, 0.4, 1.0)
+
+
+class BulletWorld:
+    """``n_rooms`` robot rooms of one layout in one private pybullet client (module docstring).
+
+    Nothing is simulated until :meth:`build`; a later :meth:`build` rebuilds from scratch (for
+    another number of rooms), and :meth:`close` disconnects. Robots are indexed flat,
+    ``k = room * N + i``.
+
+    Args:
+        n_agents: robots per room.
+        layout: where the zones and slots are.
+
+    Keyword Args:
+        time_step: physics time step (s).
+        solver_iterations: constraint-solver iterations.
+        wheel_torque: torque limit of the wheel motors (N m).
+
+    Attributes:
+        client: the pybullet client, or ``None`` before :meth:`build` and after :meth:`close`.
+        n_rooms: rooms currently built (0 if none).
+        origin: ``[n_rooms, 2]`` world position of every room's centre.
+        robot_ids: the ``n_rooms * N`` robot bodies, flat.
+        wheels: joint indices ``[left, right]`` of a robot's wheels.
+        max_wheel_speed: the URDF's wheel velocity limit (rad/s).
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        layout: RoomLayout,
+        *,
+        time_step: float,
+        solver_iterations: int,
+        wheel_torque: float,
+    ) -> None:
+        self.n_agents = n_agents
+        self.layout = layout
+        self.time_step = time_step
+        self.solver_iterations = solver_iterations
+        self.wheel_torque = wheel_torque
+        self.client: bullet_client.BulletClient | None = None
+        self.n_rooms = 0
+
+    # ------------------------------------------------------------------ build
+    def build(self, n_rooms: int) -> None:
+        """(Re)build the world for ``n_rooms`` rooms, every robot at its start slot."""
+        if self.client is None:
+            self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        c = self.client
+        c.resetSimulation()
+        c.setGravity(0, 0, -9.81)
+        c.setTimeStep(self.time_step)
+        # A zero residual threshold makes the solver always run all its iterations: with the
+        # default early exit, a collision in one room changes the iteration count, and so the
+        # results, of every other room of the batch.
+        c.setPhysicsEngineParameter(
+            numSolverIterations=self.solver_iterations,
+            solverResidualThreshold=0.0,
+            deterministicOverlappingPairs=1,
+        )
+        # Hot-path functions bound once: BulletClient.__getattr__ builds a partial per call.
+        self.get_pose = c.getBasePositionAndOrientation
+        self.get_joints = c.getJointStates
+        self.set_motors = c.setJointMotorControlArray
+        self.step_simulation = c.stepSimulation
+        self._change_dynamics = c.changeDynamics
+
+        n, lay = self.n_agents, self.layout
+        hx, hy = lay.half_size
+        n_cols = math.ceil(math.sqrt(n_rooms))
+        pitch = np.array([2 * hx + 2 * WALL_THICKNESS + _ROOM_GAP, 2 * hy + 2 * WALL_THICKNESS + _ROOM_GAP])
+        idx = np.arange(n_rooms)
+        self.origin = np.stack([idx % n_cols, idx // n_cols], -1) * pitch  # [B, 2]
+
+        floor = c.createCollisionShape(pybullet.GEOM_PLANE)
+        c.createMultiBody(0, floor, -1, [0, 0, 0])
+        t, h = WALL_THICKNESS, _WALL_HEIGHT
+        wall_half = [[hx + 2 * t, t, h / 2], [hx + 2 * t, t, h / 2], [t, hy, h / 2], [t, hy, h / 2]]
+        wall_pos = [
+            [0, hy + t, h / 2],
+            [0, -hy - t, h / 2],
+            [hx + t, 0, h / 2],
+            [-hx - t, 0, h / 2],
+        ]
+        wall_col = c.createCollisionShapeArray(
+            [pybullet.GEOM_BOX] * 4, halfExtents=wall_half, collisionFramePositions=wall_pos
+        )
+        wall_vis = c.createVisualShapeArray(
+            [pybullet.GEOM_BOX] * 4, halfExtents=wall_half, visualFramePositions=wall_pos
+        )
+        floor_vis = c.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=[hx, hy, 0.001], rgbaColor=[0.92, 0.92, 0.9, 1]
+        )
+        zone_vis = [
+            c.createVisualShape(
+                pybullet.GEOM_BOX,
+                halfExtents=[*lay.zone_half[z], 0.002],
+                rgbaColor=_ZONE_COLOURS[z],
+            )
+            for z in range(3)
+        ]
+        # The door: a panel in the wall behind the door zone, coloured by door_open.
+        door_vis = c.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=[*lay.door_half, h / 2 + 0.01], rgbaColor=_DOOR_CLOSED
+        )
+        self._door_bodies = []
+        for b in range(n_rooms):
+            ox, oy = self.origin[b]
+            c.createMultiBody(0, wall_col, wall_vis, [ox, oy, 0])
+            c.createMultiBody(0, -1, floor_vis, [ox, oy, 0.001])
+            for z in range(3):
+                cx, cy = lay.zone_centre[z]
+                c.createMultiBody(0, -1, zone_vis[z], [ox + cx, oy + cy, 0.003])
+            px, py = lay.door_centre
+            self._door_bodies.append(c.createMultiBody(0, -1, door_vis, [ox + px, oy + py, h / 2]))
+        self._door_shown = np.zeros(n_rooms, dtype=bool)
+
+        urdf = str(robot_urdf_path())
+        # Load every robot at its own start slot: robots loaded on top of each other would
+        # leave contact manifolds behind that perturb the first steps after the teleport.
+        orn = pybullet.getQuaternionFromEuler([0, 0, lay.spawn_yaw])
+        self.robot_ids = [
+            int(
+                c.loadURDF(
+                    urdf,
+                    [*(self.origin[b] + lay.slot[rules.START, i]), WHEEL_RADIUS],
+                    orn,
+                    flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                )
+            )
+            for b in range(n_rooms)
+            for i in range(n)
+        ]
+        wheels = [
+            j
+            for j in range(c.getNumJoints(self.robot_ids[0]))
+            if c.getJointInfo(self.robot_ids[0], j)[2] == pybullet.JOINT_REVOLUTE
+        ]
+        self.wheels = wheels  # [left, right]
+        # The URDF's velocity limit (rad/s); commands are scaled to stay below it.
+        self.max_wheel_speed = float(c.getJointInfo(self.robot_ids[0], wheels[0])[11])
+        for body in self.robot_ids:
+            # pybullet starts every joint with a velocity motor; make it ours.
+            self.set_motors(
+                body,
+                wheels,
+                pybullet.VELOCITY_CONTROL,
+                targetVelocities=[0.0, 0.0],
+                forces=[self.wheel_torque] * 2,
+            )
+            # Parked robots sleep: Bullet skips them until a command or a collision wakes them.
+            # The sleep threshold (summed squared velocities of all dofs) is raised above the
+            # default 0.01 so that a parked robot still rocking a little on its casters after
+            # braking (pitch rate ~0.1 rad/s) stays asleep; a driving robot (wheels at several
+            # rad/s) is far above it.
+            c.changeDynamics(
+                body,
+                -1,
+                sleepThreshold=_SLEEP_THRESHOLD,
+                activationState=pybullet.ACTIVATION_STATE_ENABLE_SLEEPING,
+            )
+        self.n_rooms = n_rooms
+
+    # ----------------------------------------------------------------- robots
+    def place(self, rooms: np.ndarray, zones: np.ndarray) -> None:
+        """Teleport the robots of ``rooms`` (``[K]``) to their slots of ``zones`` (``[K, N]``)."""
+        c, lay, n = self.client, self.layout, self.n_agents
+        orn = pybullet.getQuaternionFromEuler([0, 0, lay.spawn_yaw])
+        for b, zs in zip(rooms.tolist(), zones.tolist()):
+            for i, z in enumerate(zs):
+                body = self.robot_ids[b * n + i]
+                x, y = self.origin[b] + lay.slot[z, i]
+                c.resetBasePositionAndOrientation(body, [x, y, SPAWN_HEIGHT], orn)
+                c.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0])
+                for j in self.wheels:
+                    c.resetJointState(body, j, 0.0, 0.0)
+                self.set_motors(
+                    body,
+                    self.wheels,
+                    pybullet.VELOCITY_CONTROL,
+                    targetVelocities=[0.0, 0.0],
+                    forces=[self.wheel_torque] * 2,
+                )
+                self.sleep(body)
+
+    def sleep(self, body: int) -> None:
+        """Park robot ``body``: Bullet stops simulating it until it is hit or woken."""
+        # Bullet keeps a body asleep only while it is (nearly) still, so the residual velocity
+        # of the braking robot (a few mm/s after ``settle_time``) is removed first.
+        c = self.client
+        c.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+        for j, (q, *_) in zip(self.wheels, self.get_joints(body, self.wheels)):
+            c.resetJointState(body, j, q, 0.0)
+        self._change_dynamics(body, -1, activationState=pybullet.ACTIVATION_STATE_SLEEP)
+
+    def wake(self, body: int) -> None:
+        """Let Bullet simulate robot ``body`` again."""
+        self._change_dynamics(body, -1, activationState=pybullet.ACTIVATION_STATE_WAKE_UP)
+
+    def read_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World ``xy`` ``[R, 2]`` and ``yaw`` ``[R]`` of every robot (R = rooms x N)."""
+        raw = np.array([p + q for p, q in map(self.get_pose, self.robot_ids)])
+        # Yaw of a robot that stays upright (|roll|, |pitch| < 0.02 rad): the heading error
+        # of ignoring the tilt is second order in it.
+        return raw[:, :2], 2 * np.arctan2(raw[:, 5], raw[:, 6])
+
+    def local_poses(self) -> np.ndarray:
+        """``[n_rooms, N, 3]`` room-local ``(x, y, yaw)`` of every robot."""
+        xy, yaw = self.read_poses()
+        local = xy - np.repeat(self.origin, self.n_agents, 0)
+        return np.concatenate([local, yaw[:, None]], -1).reshape(self.n_rooms, self.n_agents, 3)
+
+    # ------------------------------------------------------------- rendering
+    def show_door(self, rooms: np.ndarray, is_open: np.ndarray) -> None:
+        """Colour the door panels of ``rooms`` (``[K]``) open or closed (``[K]`` bool)."""
+        changed = self._door_shown[rooms] != is_open
+        for b, now_open in zip(rooms[changed].tolist(), is_open[changed].tolist()):
+            colour = _DOOR_OPEN if now_open else _DOOR_CLOSED
+            self.client.changeVisualShape(self._door_bodies[b], -1, rgbaColor=colour)
+            self._door_shown[b] = now_open
+
+    def render(self, room: int = 0, width: int = 320, height: int = 240) -> np.ndarray:
+        """RGB ``uint8`` frame ``(height, width, 3)`` of room ``room`` (TinyRenderer, headless)."""
+        if self.client is None:
+            raise RuntimeError("the world is built on the first reset; reset before rendering")
+        if not 0 <= room < self.n_rooms:
+            raise IndexError(f"room must be in [0, {self.n_rooms}), got {room}")
+        c = self.client
+        hx, hy = self.layout.half_size
+        ox, oy = self.origin[room]
+        view = c.computeViewMatrixFromYawPitchRoll(
+            cameraTargetPosition=[ox, oy - 0.1 * hy, 0.0],
+            distance=1.25 * max(hx / (width / height), hy) + 0.9,
+            yaw=0,
+            pitch=-62,
+            roll=0,
+            upAxisIndex=2,
+        )
+        proj = c.computeProjectionMatrixFOV(fov=50, aspect=width / height, nearVal=0.05, farVal=30.0)
+        _, _, rgba, _, _ = c.getCameraImage(
+            width, height, view, proj, renderer=pybullet.ER_TINY_RENDERER, shadow=0
+        )
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
+
+    def close(self) -> None:
+        """Disconnect the pybullet client (a later :meth:`build` reconnects)."""
+        if self.client is not None:
+            self.client.disconnect()
+            self.client = None
+            self.n_rooms = 0
