@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -14,6 +14,35 @@ from pimbot_rl.envs.ipd import IPDCore, IteratedPrisonersDilemmaEnv
 
 #: the env kinds (one list: :data:`pimbot_rl.envs.games.KIND_GAMES`)
 KINDS = tuple(KIND_GAMES)
+
+
+def _bullet_room() -> tuple[type[GameCore], type[SocialDilemmaEnv]]:
+    # imported on first use: the robot room needs pybullet, the other kinds must not
+    from pimbot_rl.envs.bullet import BulletEscapeRoomCore, BulletEscapeRoomEnv
+
+    return BulletEscapeRoomCore, BulletEscapeRoomEnv
+
+
+#: env kind -> (its core class, its env class): the one dispatch of make_core and make_env, with
+#: the kinds of :data:`~pimbot_rl.envs.games.KIND_GAMES` (tests/envs checks that they agree)
+_CLASSES: dict[str, Callable[[], tuple[type[GameCore], type[SocialDilemmaEnv]]]] = {
+    "escape_room": lambda: (EscapeRoomCore, EscapeRoomEnv),
+    "ipd": lambda: (IPDCore, IteratedPrisonersDilemmaEnv),
+    "bullet_escape_room": _bullet_room,
+}
+
+
+def _classes_and_args(
+    kind: str, n_agents: int, min_at_lever: int, max_steps: int, randomize: bool
+) -> tuple[type[GameCore], type[SocialDilemmaEnv], tuple]:
+    """The classes of ``kind`` and the positional arguments its game takes."""
+    if kind not in _CLASSES:
+        raise ValueError(f"unknown env kind {kind!r}; accepted: {', '.join(KINDS)}")
+    core_class, env_class = _CLASSES[kind]()
+    # a game with a lever is ER(N, M); a game with fixed players (the IPD) takes only its length
+    if KIND_GAMES[kind].has_lever:
+        return core_class, env_class, (n_agents, min_at_lever, max_steps, randomize)
+    return core_class, env_class, (max_steps,)
 
 
 def make_core(
@@ -32,15 +61,8 @@ def make_core(
         15
     """
     options = dict(options or {})
-    if kind == "escape_room":
-        return EscapeRoomCore(n_agents, min_at_lever, max_steps, randomize, **options)
-    if kind == "ipd":
-        return IPDCore(max_steps, **options)
-    if kind == "bullet_escape_room":
-        from pimbot_rl.envs.bullet_room import BulletEscapeRoomCore
-
-        return BulletEscapeRoomCore(n_agents, min_at_lever, max_steps, randomize, **options)
-    raise ValueError(f"unknown env kind {kind!r}; accepted: {', '.join(KINDS)}")
+    core_class, _, args = _classes_and_args(kind, n_agents, min_at_lever, max_steps, randomize)
+    return core_class(*args, **options)
 
 
 def make_env(
@@ -61,14 +83,5 @@ def make_env(
         torch.Size([3])
     """
     options = dict(options or {})
-    if kind == "escape_room":
-        return EscapeRoomEnv(n_agents, min_at_lever, max_steps, randomize, batch_size, device, **options)
-    if kind == "ipd":
-        return IteratedPrisonersDilemmaEnv(max_steps, batch_size, device, **options)
-    if kind == "bullet_escape_room":
-        from pimbot_rl.envs.bullet_room import BulletEscapeRoomEnv
-
-        return BulletEscapeRoomEnv(
-            n_agents, min_at_lever, max_steps, randomize, batch_size, device, **options
-        )
-    raise ValueError(f"unknown env kind {kind!r}; accepted: {', '.join(KINDS)}")
+    _, env_class, args = _classes_and_args(kind, n_agents, min_at_lever, max_steps, randomize)
+    return env_class(*args, batch_size, device, **options)
