@@ -72,9 +72,6 @@ LAUNCHER_PLUGINS: dict[str, tuple[tuple[str, ...], str, str]] = {
     "ray": (("hydra_plugins.pimbot_ray_launcher", "ray"), "Ray (the ray package)", "ray"),
 }
 
-#: config fields that do not change what a run computes (ignored when comparing runs)
-RUN_ONLY_KEYS = ("progress", "resume", "overwrite", "threads", "logger", "run_dir")
-
 #: a "running" run of another host whose status was refreshed this recently is taken as alive
 ALIVE_WITHIN_S = 3600.0
 
@@ -164,25 +161,26 @@ def job_container(cfg) -> dict[str, Any]:
     return container
 
 
-def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
+def __getattr__(name: str) -> Any:
+    # RUN_ONLY_KEYS: the run-only fields, declared once in the config module; looked up on
+    # first use, since that module imports torch and this one must not
+    if name == "RUN_ONLY_KEYS":
+        from pimbot_rl.trainers.config import RUN_ONLY_FIELDS
+
+        return RUN_ONLY_FIELDS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
-    """Flattened fields that differ between two run configs, ignoring :data:`RUN_ONLY_KEYS`."""
-    a = {k: v for k, v in _flat(saved).items() if k not in RUN_ONLY_KEYS}
-    b = {k: v for k, v in _flat(wanted).items() if k not in RUN_ONLY_KEYS}
-    return sorted(k for k in set(a) | set(b) if a.get(k, "<missing>") != b.get(k, "<missing>"))
+    """Flattened fields that differ between two run configs (dicts, as written), ignoring the
+    run-only fields (:data:`pimbot_rl.trainers.config.RUN_ONLY_FIELDS`)."""
+    from pimbot_rl.trainers.config import config_differences
+
+    return config_differences(saved, wanted)
 
 
 def same_config(saved: dict[str, Any], wanted: dict[str, Any]) -> bool:
-    """True if two run configs compute the same run (only :data:`RUN_ONLY_KEYS` may differ)."""
+    """True if two run configs compute the same complete run (only run-only fields may differ)."""
     return not config_differences(saved, wanted)
 
 
@@ -220,13 +218,12 @@ def _alive_owner(status: dict[str, Any] | None) -> str | None:
 def _learning_differences(saved: dict[str, Any], cfg) -> list[str] | None:
     """Fields that make ``saved`` a different learning problem than ``cfg`` (None: unreadable)."""
     from pimbot_rl.trainers.config import ConfigError, TrainConfig
-    from pimbot_rl.trainers.trainer import _learning_signature
 
     try:
         old = TrainConfig.from_dict(saved)
     except (ConfigError, TypeError, ValueError):
         return None
-    return config_differences(_learning_signature(old), _learning_signature(cfg))
+    return cfg.learning_differences(old)
 
 
 def prepare_job(cfg) -> str:

@@ -166,7 +166,8 @@ def paper_grid(
 
 
 def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
-    """True if ``run_dir`` holds a complete run of exactly this job's configuration."""
+    """True if ``run_dir`` holds this job's complete run (:meth:`TrainConfig.run_differences
+    <pimbot_rl.trainers.config.TrainConfig.run_differences>`: only run-only fields may differ)."""
     from pimbot_rl.cli import compose_config
     from pimbot_rl.trainers.io import read_status
 
@@ -177,14 +178,11 @@ def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
 
     try:
         # through the dataclasses: a run saved before a field existed holds that field's default
-        saved = TrainConfig.from_dict(yaml.safe_load((run_dir / "config.yaml").read_text()) or {}).to_dict()
+        saved = TrainConfig.from_dict(yaml.safe_load((run_dir / "config.yaml").read_text()) or {})
     except (FileNotFoundError, yaml.YAMLError, ValueError, TypeError):
         return False
-    wanted = compose_config([*overrides, f"run_dir={run_dir}"]).to_dict()
-    for k in ("progress", "resume", "overwrite", "threads", "logger", "run_dir"):
-        saved.pop(k, None)
-        wanted.pop(k, None)
-    return saved == wanted
+    wanted = compose_config([*overrides, f"run_dir={run_dir}"])
+    return not wanted.run_differences(saved)
 
 
 def run_job(job: Job, root: Path, log_dir: Path) -> dict:

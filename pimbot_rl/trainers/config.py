@@ -21,6 +21,26 @@ ALGORITHMS = ("lio", "pg")
 LOOKAHEAD_MODES = ("first_order", "create_graph", "auto")
 LOGGERS = ("csv", "wandb")
 
+#: Fields that never change what a run writes (eval.csv, checkpoints): where its files go,
+#: what happens to a directory that already holds a run, what is shown or logged on the side,
+#: and torch's intra-op threads. Two configs that differ only in them describe the same run
+#: (:meth:`TrainConfig.run_differences`).
+#:
+#: ``device`` is *not* among them: another device gives other floating-point results for the
+#: same seeds, so a resume and the reuse of a complete run both refuse a change of device.
+#: Hydra's job directory names leave it out all the same (``configs/config.yaml``:
+#: ``hydra.job.config.override_dirname.exclude_keys`` is these fields and ``device``): a
+#: sweep's directories name the experiment, not the machine, so a sweep re-launched on another
+#: device finds its runs there and refuses to mix them, instead of silently starting a second
+#: copy of every run in new directories.
+RUN_ONLY_FIELDS: tuple[str, ...] = ("run_dir", "resume", "overwrite", "logger", "progress", "threads")
+
+#: Fields that change how long a run goes on or what it records, but not what it learns: a
+#: resumed run may differ from its checkpoint in them (train on to more ``episodes``,
+#: evaluate more often, film the end), so they stay out of :meth:`TrainConfig.learning_signature`.
+#: A *complete* run that differs in them is another run (its eval.csv has other rows).
+SCHEDULE_FIELDS: tuple[str, ...] = ("episodes", "eval_every", "checkpoint_every", "eval_video")
+
 
 class ConfigError(ValueError):
     """A configuration field has an invalid value; the message names the field."""
@@ -184,6 +204,43 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    # ------------------------------------------- does another config change the run?
+    def learning_signature(self) -> dict[str, Any]:
+        """What a resumed run must share with the checkpoint it continues.
+
+        Every field but :data:`RUN_ONLY_FIELDS` and :data:`SCHEDULE_FIELDS`, with the seeds as
+        their list (``seed=3, n_seeds=2`` is ``seeds=[3, 4]``).
+
+        Examples:
+            >>> a = TrainConfig(seed=3, n_seeds=2, episodes=100).learning_signature()
+            >>> a == TrainConfig(seeds=[3, 4], episodes=900, run_dir="elsewhere").learning_signature()
+            True
+        """
+        d = self.to_dict()
+        for k in (*RUN_ONLY_FIELDS, *SCHEDULE_FIELDS, "seed", "n_seeds"):
+            d.pop(k, None)
+        d["seeds"] = self.seed_list
+        return d
+
+    def learning_differences(self, other: TrainConfig) -> list[str]:
+        """Flattened names of the fields in which ``other`` learns something else than this
+        config (empty: a checkpoint of one can be resumed by the other)."""
+        return config_differences(other.learning_signature(), self.learning_signature())
+
+    def run_differences(self, other: TrainConfig | dict[str, Any]) -> list[str]:
+        """Flattened names of the fields in which ``other`` is another complete run than this one.
+
+        ``other`` is a config or a saved ``config.yaml`` as a dict (compared as it was written:
+        a field it lacks differs). Only :data:`RUN_ONLY_FIELDS` may differ in the same run; a
+        schedule field (e.g. ``episodes``) makes another run.
+
+        Examples:
+            >>> TrainConfig(episodes=100).run_differences(TrainConfig(episodes=200, progress=False))
+            ['episodes']
+        """
+        theirs = other.to_dict() if isinstance(other, TrainConfig) else other
+        return config_differences(theirs, self.to_dict())
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Build from nested dicts (e.g. a resolved Hydra config); unknown fields are errors."""
@@ -326,6 +383,35 @@ class TrainConfig:
                 raise ConfigError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         _device("device", self.device)
         return self
+
+
+def config_differences(
+    a: dict[str, Any], b: dict[str, Any], ignore: tuple[str, ...] = RUN_ONLY_FIELDS
+) -> list[str]:
+    """Sorted flattened names (``algorithm.lr_actor``) whose values differ between two config
+    dicts, leaving out the fields named in ``ignore`` (by default the run-only ones).
+
+    Examples:
+        >>> config_differences({"env": {"n_agents": 2}, "threads": 1}, {"env": {"n_agents": 3}, "threads": 4})
+        ['env.n_agents']
+    """
+    flat_a = {k: v for k, v in _flatten(a).items() if k not in ignore}
+    flat_b = {k: v for k, v in _flatten(b).items() if k not in ignore}
+    return sorted(k for k in set(flat_a) | set(flat_b) if flat_a.get(k, _MISSING) != flat_b.get(k, _MISSING))
+
+
+_MISSING = "<missing>"
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dicts to dotted names; other values (lists included) are kept as they are."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def _build(cls, data: dict[str, Any], prefix: str, **fixed):
