@@ -1,19 +1,170 @@
-"""Ready-made trainer callbacks."""
+"""Hooks of the training loop, and the ready-made callbacks: loggers, progress bar, video.
+
+A :class:`Callback` sees the :class:`~pimbot_rl.trainers.Trainer` at fixed points of a run;
+everything that watches a run without changing it (TorchRL loggers, the progress bar, the
+evaluation video) is one, so the loop itself holds only the algorithm and its bookkeeping.
+:func:`~pimbot_rl.trainers.build.build_callbacks` makes those a config asks for.
+"""
 
 from __future__ import annotations
 
 import copy
 import logging
+import os
+import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDictBase
 
 from pimbot_rl import keys
-from pimbot_rl.trainers.trainer import Callback, Trainer
 from pimbot_rl.transforms.act import ActPipeline
+from pimbot_rl.utils import flatten
+
+if TYPE_CHECKING:
+    from pimbot_rl.trainers.trainer import Trainer
 
 log = logging.getLogger("pimbot_rl")
+
+
+class Callback:
+    """Hooks called by :class:`~pimbot_rl.trainers.Trainer` (override the ones you need).
+
+    In order: :meth:`on_setup` once the run directory is ready; after every iteration
+    :meth:`on_iteration_end`, then :meth:`on_evaluation_end` if it evaluated;
+    :meth:`on_train_end` when training stopped normally (done or interrupted); and
+    :meth:`on_close` last, whatever happened (also after a failure): release there what
+    :meth:`on_setup` opened. Callbacks run in the order of ``Trainer.callbacks``.
+    """
+
+    def on_setup(self, trainer: Trainer) -> None: ...
+
+    def on_iteration_end(self, trainer: Trainer, losses: dict[str, float] | None) -> None: ...
+
+    def on_evaluation_end(
+        self, trainer: Trainer, metrics: dict[str, torch.Tensor], rows: list[dict]
+    ) -> None: ...
+
+    def on_train_end(self, trainer: Trainer) -> None: ...
+
+    def on_close(self, trainer: Trainer) -> None: ...
+
+
+def run_name(trainer: Trainer) -> str:
+    """``ENV__ALGO__MANIPULATION``, the name of a run in its loggers."""
+    cfg = trainer.cfg
+    return f"{cfg.env.name}__{cfg.algorithm.name}__{cfg.manipulation.get('name', 'none')}"
+
+
+class LoggerCallback(Callback):
+    """The TorchRL loggers of ``cfg.logger`` (``csv`` under ``run_dir/logs``, ``wandb`` offline).
+
+    They get the flattened config as hyperparameters and every evaluation's seed means as
+    ``eval/<column>``. A logger never stops training: one that cannot start, or fails later,
+    is dropped with a warning (``eval.csv`` is written anyway).
+    """
+
+    def __init__(self, kinds: list[str]) -> None:
+        self.kinds = list(kinds)
+        self.loggers: list[Any] = []
+
+    def on_setup(self, trainer: Trainer) -> None:
+        cfg, run_dir = trainer.cfg, trainer.run_dir
+        name = run_name(trainer)
+        self.loggers = []
+        for kind in self.kinds:
+            try:
+                if kind == "csv":
+                    from torchrl.record.loggers import CSVLogger
+
+                    self.loggers.append(CSVLogger(exp_name=name, log_dir=str(run_dir / "logs")))
+                elif kind == "wandb":
+                    os.environ.setdefault("WANDB_MODE", "offline")
+                    os.environ.setdefault("WANDB_SILENT", "true")
+                    from torchrl.record.loggers import WandbLogger
+
+                    self.loggers.append(
+                        WandbLogger(
+                            exp_name=name,
+                            save_dir=str(run_dir),
+                            project="pimbot_rl",
+                            mode="offline",
+                            config=cfg.to_dict(),
+                            log_env_packages=False,
+                        )
+                    )
+            except Exception as err:  # wandb missing or broken: keep training, eval.csv is written anyway
+                log.warning("could not start the %s logger (%s); continuing without it", kind, err)
+        for lg in self.loggers:
+            try:
+                lg.log_hparams(flatten(cfg.to_dict()))
+            except Exception:  # hparams are a nicety
+                pass
+
+    def on_evaluation_end(self, trainer: Trainer, metrics, rows) -> None:
+        for lg in self.loggers:
+            try:
+                lg.log_metrics({f"eval/{k}": v for k, v in trainer.last_eval.items()}, step=trainer.episode)
+            except Exception as err:  # a broken logger must never stop training
+                log.warning("logger %s failed (%s); disabling it", type(lg).__name__, err)
+                self.loggers.remove(lg)
+
+    def on_close(self, trainer: Trainer) -> None:
+        for lg in self.loggers:
+            finish = getattr(getattr(lg, "experiment", None), "finish", None)
+            if callable(finish):
+                try:
+                    finish()
+                except Exception:  # pragma: no cover
+                    pass
+
+
+class ProgressBar(Callback):
+    """A tqdm bar of the episodes, with the seed-episodes per second and the last evaluation.
+
+    It shows only on a terminal: a log file gets the summary lines, not thousands of updates.
+    """
+
+    def __init__(self) -> None:
+        self.bar = None
+
+    def on_setup(self, trainer: Trainer) -> None:
+        from tqdm import tqdm
+
+        cfg = trainer.cfg
+        self._t0, self._ep0, self._shown = time.perf_counter(), trainer.episode, trainer.episode
+        self.bar = tqdm(
+            total=cfg.episodes,
+            initial=trainer.episode,
+            unit="ep",
+            dynamic_ncols=True,
+            desc=f"{cfg.env.name}/{cfg.algorithm.name}/{cfg.manipulation.get('name', 'none')}",
+            disable=None,  # only on a terminal
+            mininterval=0.5,
+        )
+
+    def on_iteration_end(self, trainer: Trainer, losses) -> None:
+        self.bar.update(trainer.episode - self._shown)
+        self._shown = trainer.episode
+        self._postfix(trainer)
+
+    def on_evaluation_end(self, trainer: Trainer, metrics, rows) -> None:
+        self._postfix(trainer)
+
+    def _postfix(self, trainer: Trainer) -> None:
+        rate = (trainer.episode - self._ep0) * trainer.n_seeds / max(time.perf_counter() - self._t0, 1e-9)
+        self.bar.set_postfix(
+            seed_eps=f"{rate:.0f}/s",
+            success=trainer.last_eval.get("success_rate", float("nan")),
+            R=trainer.last_eval.get("collective_return", float("nan")),
+            refresh=False,
+        )
+
+    def on_close(self, trainer: Trainer) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 def seed_policy(trainer: Trainer, seed_index: int = 0, generator: torch.Generator | None = None):
@@ -78,7 +229,8 @@ class EvalVideoCallback(Callback):
             )
         finally:
             env.close()
-        for lg in trainer._loggers:
+        loggers = [lg for cb in trainer.callbacks if isinstance(cb, LoggerCallback) for lg in cb.loggers]
+        for lg in loggers:
             if type(lg).__name__ == "WandbLogger":
                 try:
                     import wandb

@@ -36,6 +36,9 @@ adversary runs the reverse policy.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import torch
 from tensordict import TensorDictBase
 
@@ -45,6 +48,38 @@ from pimbot_rl.envs.games import GAMES, game_of
 
 #: the actions of each game by index, as the ``received_<i>_<action>`` columns name them
 ACTION_NAMES: dict[str, tuple[str, ...]] = {name: g.action_names for name, g in GAMES.items()}
+
+#: extra outputs of a game core reported per agent when the core has them (the robot rooms)
+EXTRA_METRICS = ("energy", "distance")
+
+
+def metric_columns(game: str, n_agents: int, extras: Sequence[str] = ()) -> list[str]:
+    """Column order of ``eval.csv`` for a game with ``n_agents`` agents.
+
+    The ``received_<i>_<action>`` columns come last, so the columns before them are those of
+    older runs, in the same order.
+
+    Examples:
+        >>> metric_columns("ipd", 2)[-4:]
+        ['received_0_coop', 'received_0_defect', 'received_1_coop', 'received_1_defect']
+    """
+    cols = ["episode", "seed", "collective_return", "success_rate", "steps", "epsilon"]
+    per_agent = ["return", "total_return", "given", "received"]
+    per_agent += list(game_of(game).per_agent_columns)
+    per_agent += list(extras)
+    for name in per_agent:
+        cols += [f"{name}_{i}" for i in range(n_agents)]
+    cols += [f"received_{i}_{a}" for i in range(n_agents) for a in game_of(game).action_names]
+    return cols
+
+
+def reported_extras(core: Any) -> tuple[list[str], list[Any]]:
+    """The :data:`EXTRA_METRICS` that ``core`` outputs: their names (in column order) and their
+    keys (in the core's order), which are all a rollout has to record of the core's extras."""
+    core_keys = list(core.extra_specs())
+    leaf_names = [k[-1] if isinstance(k, tuple) else k for k in core_keys]
+    names = [n for n in EXTRA_METRICS if n in leaf_names]
+    return names, [k for k, leaf in zip(core_keys, leaf_names) if leaf in names]
 
 
 def action_names(game: str) -> tuple[str, ...]:
@@ -129,7 +164,7 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
     else:
         per_agent["lever"] = ep_mean(((action == rules.LEVER).float() * mask).sum(-2))
         per_agent["door"] = ep_mean(((action == rules.DOOR).float() * mask).sum(-2))
-    for name in ("energy", "distance"):
+    for name in EXTRA_METRICS:
         value = td.get(("next", keys.AGENTS, name), None)
         if value is not None:
             per_agent[name] = ep_mean((value.squeeze(-1).float() * mask).sum(-2))

@@ -1,0 +1,125 @@
+"""Build what a :class:`~pimbot_rl.trainers.Trainer` trains with, from a :class:`TrainConfig`.
+
+:func:`build_learner` makes the game core, the policy and incentive networks (one set of
+parameters per seed), the adversary's manipulations and the receivers' defences, the loss and
+the incentive optimisers; :func:`build_callbacks` makes the loggers, progress bar and video
+the config asks for. Invalid arguments become a :class:`ConfigError` naming the field.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from pimbot_rl.envs import GameCore
+from pimbot_rl.envs.registry import make_core
+from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
+from pimbot_rl.objectives.lio import LIOLoss
+from pimbot_rl.objectives.pg import PGLoss
+from pimbot_rl.objectives.updates import IncentiveUpdater
+from pimbot_rl.trainers.callbacks import Callback, EvalVideoCallback, LoggerCallback, ProgressBar
+from pimbot_rl.trainers.config import ConfigError, TrainConfig
+from pimbot_rl.transforms import AgentTransform
+from pimbot_rl.transforms.registry import build_transforms
+
+
+@dataclass
+class Learner:
+    """The trained pieces of a run and what updates them (``incentive``/``updater``: LIO only)."""
+
+    core: GameCore
+    policy: PolicyNet
+    incentive: IncentiveNet | None
+    act_transforms: list[AgentTransform]
+    learn_transforms: list[AgentTransform]
+    loss: LIOLoss | PGLoss
+    updater: IncentiveUpdater | None
+
+
+def build_core(cfg: TrainConfig) -> GameCore:
+    e = cfg.env
+    try:
+        return make_core(e.kind, **e.registry_kwargs())
+    except (TypeError, ValueError) as err:  # e.g. an unknown key in env.options
+        raise ConfigError(f"env ({e.kind}): {err}") from None
+
+
+def build_learner(cfg: TrainConfig, device: torch.device) -> Learner:
+    """Everything ``cfg`` trains, for its seeds, on ``device``.
+
+    Seed ``s`` initialises its policy and then its incentive network from one generator
+    seeded with ``s``, so a seed's initial weights do not depend on the other seeds.
+    """
+    a, seeds = cfg.algorithm, cfg.seed_list
+    core = build_core(cfg)
+    gens = [torch.Generator().manual_seed(int(s) & 0x7FFFFFFFFFFFFFFF) for s in seeds]
+    shape = (len(seeds),)
+    policy = PolicyNet(
+        core.obs_dim,
+        core.n_actions,
+        core.n_agents,
+        a.policy_hidden,
+        shape,
+        epsilon=a.epsilon_start,
+        generators=gens,
+    ).to(device)
+    try:
+        act_transforms, learn_transforms = build_transforms(
+            cfg.manipulation,
+            cfg.defence,
+            n_agents=core.n_agents,
+            adversary=cfg.adversary,
+            stay_action=core.stay_action,
+            r_max=a.r_max,
+            n_actions=core.n_actions,
+            seeds=seeds,
+        )
+    except (TypeError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+    if a.name != "lio":
+        loss = PGLoss(policy, gamma=a.gamma, entropy_coeff=a.entropy_coeff, learn_transforms=learn_transforms)
+        return Learner(core, policy, None, act_transforms, learn_transforms, loss, None)
+    incentive = IncentiveNet(
+        core.obs_dim,
+        core.n_actions,
+        core.n_agents,
+        a.incentive_hidden,
+        a.r_max,
+        shape,
+        generators=gens,
+    ).to(device)
+    loss = LIOLoss(
+        policy,
+        incentive,
+        lookahead_lr=a.lr_actor,
+        gamma=a.gamma,
+        entropy_coeff=a.entropy_coeff,
+        cost_coeff=a.cost_coeff,
+        act_transforms=act_transforms,
+        learn_transforms=learn_transforms,
+        lookahead_models_adversary=a.lookahead_models_adversary,
+        separate_givers=a.separate_givers,
+        lookahead_mode=cfg.resolved_lookahead_mode,
+        incentive_update=a.incentive_update,
+        outer_epsilon=a.outer_epsilon,
+        cost_units=a.cost_units,
+    )
+    loss.diagnostics = False
+    updater = IncentiveUpdater(
+        loss, lr_incentive=a.lr_incentive, lr_cost=a.lr_cost, adam_eps_style=a.adam_eps_style
+    )
+    return Learner(core, policy, incentive, act_transforms, learn_transforms, loss, updater)
+
+
+def build_callbacks(cfg: TrainConfig, extra: Sequence[Callback] = ()) -> list[Callback]:
+    """The loggers first (they log an evaluation before ``extra`` sees it, and close after every
+    ``on_train_end``), then ``extra``, the evaluation video and the progress bar."""
+    callbacks: list[Callback] = [LoggerCallback(cfg.logger)] if cfg.logger else []
+    callbacks += list(extra)
+    if cfg.eval_video:
+        callbacks.append(EvalVideoCallback())
+    if cfg.progress:
+        callbacks.append(ProgressBar())
+    return callbacks

@@ -1,0 +1,177 @@
+"""What a checkpoint holds, and the two ways to restore it into a :class:`~pimbot_rl.trainers.Trainer`.
+
+* :func:`restore` (``resume=true``) takes the whole state: weights, optimiser moments, random
+  streams, transforms and episode, so the run continues bit-identically. The checkpoint must
+  come from the same learning problem (:meth:`TrainConfig.learning_signature
+  <pimbot_rl.trainers.config.TrainConfig.learning_signature>`).
+* :func:`restore_weights` (``pimbot-rl evaluate``) takes what a policy *is*: the weights, the
+  transforms' state and the episode, into a trainer that may play another env of the same
+  game (a transfer to the robot room), with other evaluation settings.
+
+Both check every parameter's shape and finiteness, and turn any damage into a
+:class:`~pimbot_rl.trainers.io.CheckpointError` that names the source and the problem. Files
+are read with :func:`~pimbot_rl.trainers.io.load_checkpoint`, which never executes anything.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from pimbot_rl.trainers import io as rio
+from pimbot_rl.trainers.config import TrainConfig
+
+if TYPE_CHECKING:
+    from pimbot_rl.trainers.trainer import Trainer
+
+#: what a checkpoint's weights and transform states depend on, besides the parameter shapes
+#: (checked one by one): a value for each, read from a config
+WEIGHT_FIELDS: dict[str, Callable[[TrainConfig], Any]] = {
+    "env.game": lambda c: c.env.game,
+    "env.n_agents": lambda c: c.env.n_agents,
+    "algorithm.name": lambda c: c.algorithm.name,
+    "algorithm.policy_hidden": lambda c: list(c.algorithm.policy_hidden),
+    "algorithm.incentive_hidden": lambda c: list(c.algorithm.incentive_hidden),
+    "seeds": lambda c: c.seed_list,
+}
+#: ... and what the transforms' states depend on
+TRANSFORM_FIELDS: dict[str, Callable[[TrainConfig], Any]] = {
+    "manipulation": lambda c: c.manipulation,
+    "defence": lambda c: c.defence,
+    "adversary": lambda c: c.adversary,
+}
+
+
+def trainer_state(trainer: Trainer) -> dict[str, Any]:
+    """Everything needed to continue bit-identically."""
+    return {
+        "config": trainer.cfg.to_dict(),
+        "episode": trainer.episode,
+        "policy": [p.detach().clone() for p in trainer.policy.parameter_list()],
+        "incentive": []
+        if trainer.incentive is None
+        else [p.detach().clone() for p in trainer.incentive.parameter_list()],
+        **(
+            {"opt_incentive": None, "opt_cost": None}
+            if trainer.updater is None
+            else trainer.updater.state_dict()
+        ),
+        "streams": trainer.streams.state_dict(),
+        "eval_streams": trainer.eval_streams.state_dict(),
+        "generator": trainer.generator.get_state(),
+        "transforms": [t.state_dict() for t in trainer.transforms],
+        "last_eval": dict(trainer.last_eval),
+    }
+
+
+def restore(trainer: Trainer, state: dict[str, Any], source: str = "checkpoint") -> None:
+    """Load a :func:`trainer_state` into ``trainer`` to resume it; any mismatch raises ``CheckpointError``."""
+    _usable(source, lambda: _restore(trainer, state, source))
+
+
+def restore_weights(
+    trainer: Trainer,
+    checkpoint: str | os.PathLike | dict[str, Any],
+    *,
+    source: str | None = None,
+    transforms: bool = True,
+) -> TrainConfig:
+    """Load the weights (and, with ``transforms``, the transforms' state) of a checkpoint.
+
+    ``checkpoint`` is a checkpoint file, a run directory (its ``checkpoint.pt``) or a state
+    that :func:`~pimbot_rl.trainers.io.load_checkpoint` returned; ``source`` names it in error
+    messages (default: the file, or "checkpoint"). The trainer's episode becomes the
+    checkpoint's, so that ε and the scheduled manipulations are those the weights were trained
+    to; optimiser moments and random streams stay the trainer's own. Returns the configuration
+    that wrote the checkpoint.
+
+    Raises:
+        CheckpointError: naming the source and the problem: a damaged file, weights of another
+            model (the :data:`WEIGHT_FIELDS` or :data:`TRANSFORM_FIELDS` that differ, or a
+            parameter shape) or non-finite parameters.
+    """
+    if isinstance(checkpoint, dict):
+        state, name = checkpoint, source or "checkpoint"
+    else:
+        path = Path(checkpoint)
+        path = path / "checkpoint.pt" if path.is_dir() else path
+        state, name = rio.load_checkpoint(path), source or str(path)
+    return _usable(name, lambda: _restore_weights(trainer, state, name, transforms))
+
+
+def _usable(source: str, load: Callable[[], Any]) -> Any:
+    """Run ``load``; a state that is not what it should be becomes a ``CheckpointError``."""
+    try:
+        return load()
+    except rio.CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, RuntimeError, AttributeError) as err:
+        what = f"missing entry {err}" if isinstance(err, KeyError) else f"{type(err).__name__}: {err}"
+        raise rio.CheckpointError(f"{source} does not hold a usable state for this run ({what})") from None
+
+
+def _restore(trainer: Trainer, state: dict[str, Any], source: str) -> None:
+    if not isinstance(state, dict):
+        raise rio.CheckpointError(f"{source}: expected a state dict, got {type(state).__name__}")
+    if trainer.cfg.learning_differences(TrainConfig.from_dict(state["config"])):
+        raise rio.CheckpointError(
+            f"{source} was written by a different configuration; refusing to resume "
+            "(only episodes, eval/checkpoint periods, loggers and progress may change)"
+        )
+    _load_parameters(trainer, state, source)
+    if trainer.updater is not None:
+        trainer.updater.load_state_dict(state)
+    trainer.streams.load_state_dict(state["streams"])
+    trainer.eval_streams.load_state_dict(state["eval_streams"])
+    trainer.generator.set_state(state["generator"])
+    _load_transforms(trainer, state, source)
+    trainer.episode = int(state["episode"])
+    trainer.last_checkpoint_episode = trainer.episode
+    trainer.last_eval = dict(state.get("last_eval", {}))
+
+
+def _restore_weights(trainer: Trainer, state: dict[str, Any], source: str, transforms: bool) -> TrainConfig:
+    if not isinstance(state, dict):
+        raise rio.CheckpointError(f"{source}: expected a state dict, got {type(state).__name__}")
+    saved = TrainConfig.from_dict(state["config"])
+    fields = {**WEIGHT_FIELDS, **(TRANSFORM_FIELDS if transforms else {})}
+    diff = [
+        f"{name} is {get(saved)!r} there, {get(trainer.cfg)!r} here"
+        for name, get in fields.items()
+        if get(saved) != get(trainer.cfg)
+    ]
+    if diff:
+        raise rio.CheckpointError(f"{source} holds the weights of another model: {'; '.join(diff)}")
+    _load_parameters(trainer, state, source)
+    if transforms:
+        _load_transforms(trainer, state, source)
+    trainer.episode = int(state["episode"])
+    return saved
+
+
+def _load_parameters(trainer: Trainer, state: dict[str, Any], source: str) -> None:
+    with torch.no_grad():
+        for name, params in (
+            ("policy", trainer.policy.parameter_list()),
+            ("incentive", [] if trainer.incentive is None else trainer.incentive.parameter_list()),
+        ):
+            saved_params = state[name]
+            if len(saved_params) != len(params) or any(
+                not isinstance(s, torch.Tensor) or s.shape != p.shape for s, p in zip(saved_params, params)
+            ):
+                raise rio.CheckpointError(f"{source}: {name} parameters do not match this model")
+            if not all(bool(torch.isfinite(s).all()) for s in saved_params):
+                raise rio.CheckpointError(f"{source}: {name} parameters are not finite (NaN/inf)")
+            for p, s in zip(params, saved_params):
+                p.copy_(s)
+
+
+def _load_transforms(trainer: Trainer, state: dict[str, Any], source: str) -> None:
+    if len(state["transforms"]) != len(trainer.transforms):
+        raise rio.CheckpointError(f"{source}: transform states do not match this run")
+    for t, s in zip(trainer.transforms, state["transforms"]):
+        t.load_state_dict(s)
