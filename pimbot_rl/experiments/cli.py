@@ -406,9 +406,9 @@ def sweep_summary(table, group_by: Sequence[str], final_per_seed) -> list[str]:
 
 def cmd_evaluate(argv: Sequence[str]) -> None:
     """Evaluate a trained run's checkpoint, optionally in another env (e.g. the robot room)."""
-    import torch
     import yaml
 
+    from pimbot_rl.envs.games import game_of
     from pimbot_rl.trainers import TrainConfig, Trainer
     from pimbot_rl.trainers.io import CheckpointError, load_checkpoint
 
@@ -442,9 +442,9 @@ def cmd_evaluate(argv: Sequence[str]) -> None:
         other = compose_config([*env_overrides, "run_dir=/tmp/unused"]).to_dict()
         reference_env = cfg_dict["env"]
         cfg_dict["env"] = other["env"]
-        if (cfg_dict["env"]["n_agents"], cfg_dict["env"]["kind"] == "ipd") != (
+        if (cfg_dict["env"]["n_agents"], game_of(cfg_dict["env"]["kind"])) != (
             reference_env["n_agents"],
-            reference_env["kind"] == "ipd",
+            game_of(reference_env["kind"]),
         ):
             raise SystemExit(
                 "pimbot-rl: error: env: the target env must have the same agents and game as the "
@@ -462,19 +462,16 @@ def cmd_evaluate(argv: Sequence[str]) -> None:
     cfg_dict.update(run_dir=str(run_dir / "evaluate"), overwrite=True, resume=False, progress=False)
     cfg = TrainConfig.from_dict(cfg_dict)
     trainer = Trainer(cfg)
-    with torch.no_grad():
-        for p_, s in zip(trainer.policy.parameter_list(), state["policy"]):
-            p_.copy_(s)
-        if trainer.incentive is not None:
-            for p_, s in zip(trainer.incentive.parameter_list(), state["incentive"]):
-                p_.copy_(s)
-    trainer.episode = int(state["episode"])
+    try:  # the checks of a resume, for what evaluation needs (same game, agents, networks, seeds)
+        trained = trainer.load_weights(state, source=str(ckpt_path))
+    except CheckpointError as err:
+        raise SystemExit(f"pimbot-rl: error: {err}") from None
     metrics = {k: v.tolist() for k, v in trainer.evaluate().items()}
     print(
         f"{cfg.env.name}: success {sum(metrics['success_rate']) / len(metrics['success_rate']):.2f}, "
         f"collective return {sum(metrics['collective_return']) / len(metrics['collective_return']):.2f} "
         f"(mean over {len(trainer.seeds)} seeds x {cfg.n_eval} episodes; trained {trainer.episode} episodes on "
-        f"{state['config']['env']['name']})"
+        f"{trained.env.name})"
     )
     if args.json:
         Path(args.json).write_text(json.dumps({"env": cfg.env.name, "metrics": metrics}, indent=2))

@@ -1,0 +1,116 @@
+"""``Trainer.load_weights``: a checkpoint's weights for evaluation, with the checks of a resume."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pimbot_rl.experiments.cli import cmd_evaluate
+from pimbot_rl.trainers import AlgorithmConfig, EnvConfig, TrainConfig, Trainer
+from pimbot_rl.trainers.io import CheckpointError, load_checkpoint
+
+MANIPULATION = {"name": "random_incentive"}  # a transform with a state (its random stream)
+
+
+def _cfg(run_dir, **kw) -> TrainConfig:
+    base = dict(
+        n_seeds=2,
+        episodes=6,
+        eval_every=3,
+        n_eval=2,
+        progress=False,
+        logger=[],
+        manipulation=MANIPULATION,
+        run_dir=str(run_dir),
+    )
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("trained") / "run"
+    tr = Trainer(_cfg(run_dir))
+    tr.train()
+    return tr
+
+
+def test_load_weights_gives_the_trained_weights_transforms_and_episode(trained, tmp_path):
+    fresh = Trainer(_cfg(tmp_path / "fresh", n_eval=5))  # evaluation settings may differ
+    assert not torch.equal(fresh.policy.parameter_list()[0], trained.policy.parameter_list()[0])
+    saved = fresh.load_weights(trained.run_dir)  # a run directory: its checkpoint.pt
+    assert saved.run_dir == str(trained.run_dir) and fresh.episode == trained.episode == 6
+    for net in ("policy", "incentive"):
+        for a, b in zip(getattr(fresh, net).parameter_list(), getattr(trained, net).parameter_list()):
+            assert torch.equal(a, b)
+    for a, b in zip(fresh.transforms, trained.transforms):
+        assert a.streams.counter == b.streams.counter > 0
+    # the rest of the training state stays the trainer's own
+    assert fresh.streams.counter == 0 and fresh.updater.optimizers()[0][1].state == {}
+    assert fresh.evaluate()["success_rate"].shape == (2,)
+
+
+def test_load_weights_into_another_env_of_the_same_game(trained, tmp_path):
+    longer = Trainer(_cfg(tmp_path / "t", env=EnvConfig(max_steps=8)))
+    longer.load_weights(load_checkpoint(trained.run_dir / "checkpoint.pt"))
+    assert torch.equal(longer.policy.parameter_list()[-1], trained.policy.parameter_list()[-1])
+
+
+@pytest.mark.parametrize(
+    "change,problem",
+    [
+        (dict(env=EnvConfig(name="er_3_1", n_agents=3)), "env.n_agents is 2 there, 3 here"),
+        (dict(env=EnvConfig(name="ipd", kind="ipd")), "env.game is 'escape_room' there, 'ipd' here"),
+        (dict(seed=4), r"seeds is \[0, 1\] there, \[4, 5\] here"),
+        (dict(algorithm=AlgorithmConfig(policy_hidden=[8])), "algorithm.policy_hidden"),
+        (dict(algorithm=AlgorithmConfig(name="pg")), "algorithm.name is 'lio' there, 'pg' here"),
+        (dict(manipulation={"name": "none"}), "manipulation"),
+    ],
+)
+def test_a_checkpoint_of_another_model_is_refused_naming_the_difference(trained, tmp_path, change, problem):
+    other = Trainer(_cfg(tmp_path / "o", **change))
+    before = [p.clone() for p in other.policy.parameter_list()]
+    with pytest.raises(
+        CheckpointError, match=rf"checkpoint\.pt holds the weights of another model: .*{problem}"
+    ):
+        other.load_weights(trained.run_dir / "checkpoint.pt")
+    assert all(torch.equal(a, b) for a, b in zip(before, other.policy.parameter_list()))
+
+
+def test_without_transforms_only_the_networks_must_match(trained, tmp_path):
+    other = Trainer(_cfg(tmp_path / "o", manipulation={"name": "none"}))
+    other.load_weights(trained.run_dir, transforms=False)
+    assert torch.equal(other.policy.parameter_list()[0], trained.policy.parameter_list()[0])
+
+
+@pytest.mark.parametrize(
+    "damage,problem",
+    [
+        (lambda s: s["policy"][0].fill_(float("nan")), "policy parameters are not finite"),
+        (lambda s: s["incentive"].pop(), "incentive parameters do not match this model"),
+        (lambda s: s.pop("transforms"), "missing entry 'transforms'"),
+        (lambda s: s.__setitem__("transforms", []), "transform states do not match"),
+    ],
+)
+def test_a_damaged_checkpoint_is_refused(trained, tmp_path, damage, problem):
+    state = load_checkpoint(trained.run_dir / "checkpoint.pt")
+    damage(state)
+    with pytest.raises(CheckpointError, match=f"^my checkpoint.*{problem}"):
+        Trainer(_cfg(tmp_path / "d")).load_weights(state, source="my checkpoint")
+
+
+def test_a_file_that_is_no_checkpoint_is_refused_unread(tmp_path):
+    bad = tmp_path / "checkpoint.pt"
+    bad.write_bytes(b"\x80\x04 not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a torch checkpoint archive"):
+        Trainer(_cfg(tmp_path / "d")).load_weights(bad)
+
+
+def test_evaluate_refuses_the_checkpoint_of_another_run(trained, tmp_path, capsys):
+    cmd_evaluate([str(trained.run_dir), "n_eval=2"])
+    assert "trained 6 episodes on er_2_1" in capsys.readouterr().out
+    other = Trainer(_cfg(tmp_path / "other", seed=4))
+    other.train()
+    with pytest.raises(
+        SystemExit, match=r"pimbot-rl: error: .*checkpoint\.pt holds the weights of another model: seeds"
+    ):
+        cmd_evaluate([str(trained.run_dir), "--checkpoint", str(other.run_dir / "checkpoint.pt")])
