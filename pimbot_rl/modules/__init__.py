@@ -1,7 +1,9 @@
-"""Networks of pimbot_rl agents (independent per agent and per seed)."""
+"""Networks of pimbot_rl agents (independent per agent and per seed) and the interfaces the
+objectives need from them (:mod:`pimbot_rl.modules.interfaces`)."""
 
 from __future__ import annotations
 
+from pimbot_rl.modules.interfaces import FirstOrderPolicy, FunctionalIncentive, FunctionalPolicy
 from pimbot_rl.modules.lio import (
     IncentiveNet,
     LIOActor,
@@ -16,6 +18,9 @@ from pimbot_rl.modules.mlp import AgentMLP, agent_mlp
 
 __all__ = [
     "AgentMLP",
+    "FirstOrderPolicy",
+    "FunctionalIncentive",
+    "FunctionalPolicy",
     "IncentiveNet",
     "LIOActor",
     "PolicyNet",
