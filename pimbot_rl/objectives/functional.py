@@ -6,6 +6,7 @@ rollout layout); per-agent quantities add an agent dim, e.g. rewards ``[*B, T, N
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -84,10 +85,18 @@ def reduce_episodes(x: torch.Tensor, n_param_dims: int, n_trailing: int) -> torc
     reproduces the LIO reference exactly).
     """
     reduce_dims = tuple(range(n_param_dims, x.dim() - n_trailing))
-    n_ep = 1
-    for d in reduce_dims[:-1]:
-        n_ep *= x.shape[d]
-    return x.sum(dim=reduce_dims) / n_ep
+    return x.sum(dim=reduce_dims) / n_episodes(x.shape, n_param_dims, n_trailing)
+
+
+def n_episodes(shape: Sequence[int], n_param_dims: int, n_trailing: int = 0) -> int:
+    """Episodes per parameter slice of a ``[*P, *E, T, *trailing]`` shape: ``Π E``, the divisor
+    of :func:`reduce_episodes`.
+
+    Examples:
+        >>> n_episodes((4, 3, 5, 2), n_param_dims=1, n_trailing=1)  # 4 seeds, 3 episodes of 5 steps, 2 agents
+        3
+    """
+    return math.prod(shape[n_param_dims : max(len(shape) - n_trailing - 1, n_param_dims)])
 
 
 def sgd_step(
@@ -99,8 +108,6 @@ def sgd_step(
 
 def check_coefficients(**values) -> None:
     """Validate loss hyperparameters: finite real numbers, ``gamma`` in [0, 1], the rest >= 0."""
-    import math
-
     for name, v in values.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ValueError(f"{name} must be a finite number, got {v!r}")
