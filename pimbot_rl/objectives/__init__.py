@@ -1,10 +1,16 @@
-"""Objectives (TorchRL ``LossModule``\\ s): LIO and the independent policy-gradient baseline."""
+"""Objectives (TorchRL ``LossModule``\\ s): LIO and the independent policy-gradient baseline.
+
+``pg`` (PGLoss, the policy-gradient part) <- ``lio`` (LIOLoss, which adds incentives and the
+lookahead of ``lookahead``) <- ``updates`` (the incentive optimisers); ``functional`` holds the
+tensor maths they share.
+"""
 
 from __future__ import annotations
 
-from pimbot_rl.objectives import functional
-from pimbot_rl.objectives.lio import LIOLoss, Lookahead
+from pimbot_rl.objectives import functional, lookahead
+from pimbot_rl.objectives.lio import LIOLoss
+from pimbot_rl.objectives.lookahead import LOOKAHEAD_MODES, Lookahead
 from pimbot_rl.objectives.pg import PGLoss
 from pimbot_rl.objectives.updates import IncentiveUpdater
 
-__all__ = ["IncentiveUpdater", "LIOLoss", "Lookahead", "PGLoss", "functional"]
+__all__ = ["LOOKAHEAD_MODES", "IncentiveUpdater", "LIOLoss", "Lookahead", "PGLoss", "functional", "lookahead"]

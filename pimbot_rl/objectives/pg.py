@@ -1,4 +1,9 @@
-"""The independent policy-gradient (REINFORCE) baseline of LIO: no incentives at all."""
+"""Independent policy gradient (REINFORCE): the PG baseline of LIO and the inner objective of LIO.
+
+:class:`PGLoss` owns everything policy-gradient: reading a rollout, the learn-time transforms,
+and the per-agent objective ``J``. :class:`~pimbot_rl.objectives.LIOLoss` specialises it: its
+inner step ascends the same ``J`` on a learning reward that adds the incentives received.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +13,13 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from pimbot_rl import keys
-from pimbot_rl.modules.lio import PolicyNet
+from pimbot_rl.modules.interfaces import FunctionalPolicy, find_submodule
 from pimbot_rl.objectives import functional as F
-from pimbot_rl.objectives.lio import _as_tuple, find_submodule
 
 
 class PGLoss(LossModule):
@@ -25,7 +29,8 @@ class PGLoss(LossModule):
     extrinsic reward-to-go; the LIO trainer steps θ with plain SGD of size ``lr_actor``.
 
     Args:
-        actor_network: a module containing a :class:`~pimbot_rl.modules.PolicyNet`.
+        actor_network: a module containing a :class:`~pimbot_rl.modules.interfaces.FunctionalPolicy`,
+            e.g. a :class:`~pimbot_rl.modules.PolicyNet` or the actor of :func:`~pimbot_rl.modules.make_actor`.
 
     Keyword Args:
         gamma: discount (0.99).
@@ -48,7 +53,17 @@ class PGLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Keys read by :class:`PGLoss` (see :class:`~pimbot_rl.objectives.LIOLoss`)."""
+        """Keys read by :class:`PGLoss`; change them with :meth:`set_keys`.
+
+        Attributes:
+            observation: per-agent observation. Defaults to ``("agents", "observation")``.
+            action: executed joint action. Defaults to ``("agents", "action")``.
+            reward: extrinsic reward, read under ``"next"``. Defaults to ``("agents", "reward")``.
+            done: done flag, read under ``"next"``; only the first episode of each row is used.
+                Defaults to ``"done"``.
+            valid: optional ``[*B, T]`` mask of valid steps overriding ``done``. Defaults to
+                ``"valid"``.
+        """
 
         observation: NestedKey = keys.OBSERVATION
         action: NestedKey = keys.ACTION
@@ -73,7 +88,7 @@ class PGLoss(LossModule):
     ) -> None:
         super().__init__()
         F.check_coefficients(gamma=gamma, entropy_coeff=entropy_coeff)
-        self.policy_net: PolicyNet = find_submodule(actor_network, PolicyNet)
+        self.policy_net: FunctionalPolicy = find_submodule(actor_network, FunctionalPolicy, "actor_network")
         self.convert_to_functional(actor_network, "actor_network")
         self.gamma = float(gamma)
         self.entropy_coeff = float(entropy_coeff)
@@ -81,41 +96,76 @@ class PGLoss(LossModule):
         self.n_agents = self.policy_net.n_agents
         self.n_param_dims = len(self.policy_net.param_shape)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
+    def _forward_value_estimator_keys(self, **kwargs) -> None:  # REINFORCE returns, no value estimator
         pass
 
-    def objective(self, td: TensorDictBase, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
-        """Per-agent objective ``[*P, N]`` (with graph to the policy parameters)."""
+    # ------------------------------------------------------------------ data
+    def _read(self, td: TensorDictBase):
+        """``(obs, action, reward, valid)`` of a rollout: ``reward`` ``[*B, T, N]`` in the
+        observation dtype, ``valid`` ``[*B, T]`` bool (the ``valid`` key, else the first episode)."""
         k = self.tensor_keys
-        obs, action = td.get(k.observation), td.get(k.action)
-        reward = td.get(("next", *_as_tuple(k.reward)))
+        obs = td.get(k.observation)
+        action = td.get(k.action)
+        reward = td.get(unravel_key(("next", k.reward)))
+        if reward.dim() == action.dim() + 1:
+            reward = reward.squeeze(-1)
         valid = td.get(k.valid, None)
         if valid is None:
-            valid = F.valid_mask(td.get(("next", *_as_tuple(k.done))))
-        valid = valid.reshape(action.shape[:-1]).bool()
-        scale = None
-        if self.learn_transforms:
-            data = {
-                keys.REWARD: reward.reshape(1, *action.shape, 1).to(obs.dtype),
-                keys.INCENTIVE: torch.zeros(
-                    (1, *action.shape, self.n_agents), dtype=obs.dtype, device=obs.device
-                ),
-                keys.OBJECTIVE_SCALE: torch.ones((1, *action.shape, 1), dtype=obs.dtype, device=obs.device),
-                keys.LEAD_DIMS: 1,
-            }
-            for t in self.learn_transforms:
-                data = t.apply_to(data)
-            reward = data[keys.REWARD][0]
-            scale = data[keys.OBJECTIVE_SCALE][0].squeeze(-1)
-        reward = reward.reshape(action.shape).to(obs.dtype)
-        params = self.policy_net.parameter_list() if params is None else params
-        probs = self.policy_net.functional(params, obs)
+            valid = F.valid_mask(td.get(unravel_key(("next", k.done))))
+        elif valid.dim() == action.dim():
+            valid = valid.squeeze(-1)
+        return obs, action, reward.to(obs.dtype), valid.bool()
+
+    def _apply_learn_transforms(
+        self, transforms: Sequence[Transform], incentive: torch.Tensor, reward: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Run learn-time transforms on ``[G, *B, T, N, N]`` incentives and ``[G, *B, T, N]`` rewards.
+
+        Returns the transformed ``(incentive, reward, objective scale)``; the scale is ``None``
+        (and the inputs come back untouched) when there is no transform.
+        """
+        if not transforms:
+            return incentive, reward, None
+        shape = incentive.shape[:-2]
+        data = {
+            keys.INCENTIVE: incentive,
+            keys.REWARD: reward.unsqueeze(-1).expand(*shape, self.n_agents, 1),
+            keys.OBJECTIVE_SCALE: torch.ones(
+                (*shape, self.n_agents, 1), dtype=reward.dtype, device=reward.device
+            ),
+            keys.LEAD_DIMS: 1,
+        }
+        for t in transforms:
+            data = t.apply_to(data)
+        return data[keys.INCENTIVE], data[keys.REWARD].squeeze(-1), data[keys.OBJECTIVE_SCALE].squeeze(-1)
+
+    # ------------------------------------------------------------- objective
+    def _inner_objective(self, params, obs, action, learning_reward, valid, scale, n_param_dims):
+        """Per-agent J = Σ_t logπ(a_t)·G_t + c_H·H_t (times the objective scale), ``[*P, N]``.
+
+        ``n_param_dims`` leading dims of ``params`` (and of the data) are parameter batch dims:
+        the seeds, plus LIO's giver copies.
+        """
+        probs = self.policy_net.functional(params, obs, n_param_dims=n_param_dims)
         logp, entropy = F.log_prob_and_entropy(probs, action)
-        returns = F.discounted_returns(reward, self.gamma, valid)
+        returns = F.discounted_returns(learning_reward, self.gamma, valid)
         per_step = (logp * returns + self.entropy_coeff * entropy) * valid.unsqueeze(-1)
         if scale is not None:
-            per_step = per_step * scale
-        return F.reduce_episodes(per_step, self.n_param_dims, 1)
+            per_step = per_step * scale  # reverse policy: the whole objective changes sign
+        return F.reduce_episodes(per_step, n_param_dims, 1)
+
+    def objective(self, td: TensorDictBase, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+        """Per-agent objective ``[*P, N]`` on the extrinsic reward (with graph to the policy parameters)."""
+        obs, action, reward, valid = self._read(td)
+        scale = None
+        if self.learn_transforms:
+            zeros = torch.zeros((1, *action.shape, self.n_agents), dtype=obs.dtype, device=obs.device)
+            _, rewards, scales = self._apply_learn_transforms(
+                self.learn_transforms, zeros, reward.unsqueeze(0)
+            )
+            reward, scale = rewards[0], scales[0]
+        params = self.policy_net.parameter_list() if params is None else params
+        return self._inner_objective(params, obs, action, reward, valid, scale, self.n_param_dims)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         j = self.objective(tensordict)

@@ -30,7 +30,8 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from pimbot_rl.objectives.lio import LIOLoss, Lookahead
+from pimbot_rl.objectives.lio import LIOLoss
+from pimbot_rl.objectives.lookahead import Lookahead
 
 ADAM_EPS_STYLES = ("torch", "tf")
 
