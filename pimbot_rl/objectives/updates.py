@@ -53,23 +53,24 @@ class IncentiveUpdater:
             own path; ``False`` forces the sequential implementation (the tests compare both).
 
     Examples:
+        One LIO iteration of the reference learner in ER(3, 2):
+
         >>> import torch
-        >>> from tensordict import TensorDict
         >>> from pimbot_rl.envs import EscapeRoomEnv
         >>> from pimbot_rl.modules import IncentiveNet, PolicyNet, make_lio_policy
-        >>> env = EscapeRoomEnv(3, 2, batch_size=(4,))
-        >>> pol, inc = PolicyNet(11, 3, 3, epsilon=0.5), IncentiveNet(11, 3, 3)
-        >>> loss = LIOLoss(pol, inc, lookahead_lr=1e-2, incentive_update="coupled")
-        >>> updater = IncentiveUpdater(loss, lr_incentive=1e-3, lr_cost=1e-4, adam_eps_style="tf")
-        >>> with torch.no_grad():  # rollouts are data: no graph to η through what was sent
-        ...     tau = env.rollout(5, make_lio_policy(pol, inc), break_when_any_done=False)
-        >>> la = loss.lookahead(tau, differentiable=False)
-        >>> with torch.no_grad():
-        ...     tau_hat = env.rollout(
-        ...         5, make_lio_policy(loss.acting_policy(la), inc), break_when_any_done=False
-        ...     )
+        >>> env, pol, inc = EscapeRoomEnv(3, 2, batch_size=(4,)), PolicyNet(11, 3, 3), IncentiveNet(11, 3, 3)
+        >>> updater = IncentiveUpdater(
+        ...     LIOLoss(pol, inc, lookahead_lr=1e-2, incentive_update="coupled"),
+        ...     lr_incentive=1e-3, lr_cost=1e-4, adam_eps_style="tf",
+        ... )
+        >>> @torch.no_grad()  # rollouts are data: no graph to η through what was sent
+        ... def rollout(policy):
+        ...     return env.rollout(5, make_lio_policy(policy, inc), break_when_any_done=False)
+        >>> tau = rollout(pol)
+        >>> la = updater.loss.lookahead(tau, differentiable=updater.needs_differentiable_lookahead)
         >>> eta0 = [p.detach().clone() for p in inc.parameter_list()]
-        >>> out = updater.step(tau, tau_hat, la)
+        >>> out = updater.step(tau, rollout(updater.loss.acting_policy(la)), la)
+        >>> updater.loss.apply_update(la)
         >>> sorted(out), any(bool((p != q).any()) for p, q in zip(inc.parameter_list(), eta0))
         (['loss_cost', 'loss_incentive'], True)
     """
