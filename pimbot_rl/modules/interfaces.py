@@ -122,6 +122,8 @@ def interface_members(interface: type) -> list[str]:
         >>> interface_members(FunctionalIncentive)
         ['n_agents', 'r_max', 'param_shape', 'parameter_list', 'functional']
     """
+    if not getattr(interface, "_is_protocol", False):
+        raise TypeError(f"expected a typing.Protocol, got {interface!r} (use isinstance for a class)")
     names: dict[str, None] = {}
     for base in reversed(interface.__mro__):
         if base in (object, Protocol) or not getattr(base, "_is_protocol", False):

@@ -29,6 +29,8 @@ def test_pimbot_networks_implement_the_interfaces():
 def test_first_order_policy_adds_only_the_gradient_factors():
     extra = set(interface_members(FirstOrderPolicy)) - set(interface_members(FunctionalPolicy))
     assert extra == {"log_prob_grad_features"}
+    with pytest.raises(TypeError, match="Protocol"):  # a concrete class has no member list to check
+        find_submodule(PolicyNet(7, 3, 2), PolicyNet)
 
 
 @pytest.mark.parametrize("wrap", ["bare", "actor", "lio_policy"])
