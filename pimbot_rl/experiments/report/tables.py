@@ -1,0 +1,189 @@
+"""The report's Markdown tables, each a list of lines built from the labelled table of one learner.
+
+Tables show the median over seeds of the final values (:func:`~.cells.final_per_seed`), or the
+interquartile mean with its 95 % stratified-bootstrap interval (:mod:`pimbot_rl.experiments.stats`);
+convergence is compared seed by seed with an exact sign test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+
+from pimbot_rl.experiments import stats
+from pimbot_rl.experiments.convergence import convergence_by_seed, summarize_convergence
+from pimbot_rl.experiments.report.cells import (
+    DEFENCE_ROOM,
+    DEFENCE_VARIANTS,
+    agent_cols,
+    defences_of,
+    final_per_seed,
+    fmt,
+    main_cells,
+    optimum,
+    select_cell,
+)
+from pimbot_rl.experiments.report.paper import (
+    COND_LABELS,
+    OFFICIAL_CONVERGENCE,
+    PAPER_CONVERGENCE,
+    ROOM_LABELS,
+)
+
+#: the rooms and conditions of the convergence table (the paper's, and ER(4,3))
+CONVERGENCE_ROOMS = ("er_4_2", "er_2_1", "er_4_3")
+CONVERGENCE_CONDITIONS = ("none", "partial_communication")
+#: ``{(room, condition): ({seed: convergence episode}, summary)}``, see :func:`convergence_stats`
+ConvergenceStats = dict[tuple[str, str], tuple[dict[int, float | None], dict]]
+
+
+def convergence_stats(t: pd.DataFrame) -> ConvergenceStats:
+    """Convergence per seed, and its summary, of the undefended cells of the convergence table."""
+    out: ConvergenceStats = {}
+    for room in CONVERGENCE_ROOMS:
+        for cond in CONVERGENCE_CONDITIONS:
+            df = select_cell(t, room, cond)
+            if not df.empty:
+                conv = convergence_by_seed(df, optimum(df.iloc[0]))
+                out[(room, cond)] = (conv, summarize_convergence(list(conv.values())))
+    return out
+
+
+def _conv_k(s: dict) -> str:
+    if s["n_converged"] == 0:
+        return f"never (0/{s['n_seeds']})"
+    return (
+        f"{s['median'] / 1e3:.1f} [{s['q25'] / 1e3:.1f}–{s['q75'] / 1e3:.1f}] "
+        f"({s['n_converged']}/{s['n_seeds']})"
+    )
+
+
+def convergence_rows(t: pd.DataFrame) -> tuple[list[str], ConvergenceStats]:
+    """The convergence table and :func:`convergence_stats`."""
+    lines = [
+        "| room | method | ours: median [IQR] ×10³ (converged/seeds) | paper ×10³ | official logs ×10³ | "
+        "ours: median of all seeds, unconverged = ∞ [95% bootstrap CI] ×10³ |",
+        "|---|---|---|---|---|---|",
+    ]
+    conv_stats = convergence_stats(t)
+    for (room, cond), (conv, s) in conv_stats.items():
+        ci = stats.median_ci(list(conv.values()))
+        paper, official = PAPER_CONVERGENCE.get((room, cond)), OFFICIAL_CONVERGENCE.get((room, cond))
+        lines.append(
+            f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_conv_k(s)} | "
+            f"{'–' if paper is None else f'{paper:g}'} | {'–' if official is None else f'{official:g}'} | "
+            f"{ci.fmt(1, scale=1e3)} |"
+        )
+    return lines, conv_stats
+
+
+def paired_rows(conv_stats: ConvergenceStats) -> list[str]:
+    """PC vs LIO convergence paired by seed (an unconverged seed converges at +∞)."""
+    lines = [
+        "| room | PC sooner / later / tied (paired seeds) | exact two-sided sign test p | "
+        "median over seeds of LIO − PC ×10³ |",
+        "|---|---|---|---|",
+    ]
+    for room in ("er_4_2", "er_2_1"):
+        if (room, "none") in conv_stats and (room, "partial_communication") in conv_stats:
+            st = stats.sign_test(
+                conv_stats[(room, "partial_communication")][0], conv_stats[(room, "none")][0]
+            )
+            d = st.median_difference
+            diff = ("∞" if d > 0 else "−∞") if math.isinf(d) else fmt(d / 1e3, 1)
+            lines.append(
+                f"| {ROOM_LABELS[room]} | {st.sooner} / {st.later} / {st.ties} of {st.n} | "
+                f"{st.p_value:.3g} | {diff} |"
+            )
+    return lines if len(lines) > 2 else []
+
+
+def final_table(t: pd.DataFrame) -> list[str]:
+    """Final success, returns and incentives of every undefended cell (median over seeds)."""
+    lines = [
+        "| room | condition | success | collective return | adversary extrinsic | adversary total | "
+        "cooperators extrinsic | cooperators total | adversary given | adversary received |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for room, cond, f in main_cells(t):
+        ret, tot = agent_cols(f, "return_"), agent_cols(f, "total_return_")
+        lines.append(
+            f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {fmt(f['success_rate'].median())} | "
+            f"{fmt(f['collective_return'].median())} | {fmt(f[ret[0]].median())} | {fmt(f[tot[0]].median())} | "
+            f"{fmt(f[ret[1:]].mean(axis=1).median())} | {fmt(f[tot[1:]].mean(axis=1).median())} | "
+            f"{fmt(f['given_0'].median())} | {fmt(f['received_0'].median())} |"
+        )
+    return lines
+
+
+def final_iqm_table(t: pd.DataFrame) -> list[str]:
+    """Final success and collective return: IQM over seeds [95 % stratified-bootstrap CI]."""
+    lines = [
+        "| room | condition | seeds | success: IQM [95% CI] | collective return: IQM [95% CI] |",
+        "|---|---|---|---|---|",
+    ]
+    for room, cond, f in main_cells(t):
+        if f.empty:
+            continue
+        su, co = stats.iqm_ci(f["success_rate"]), stats.iqm_ci(f["collective_return"])
+        lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {su.n} | {su.fmt()} | {co.fmt()} |")
+    return lines
+
+
+def received_table(t: pd.DataFrame) -> list[str]:
+    """Escape Room: final incentive received per action taken (``received_<i>_<action>``)."""
+    from pimbot_rl.trainers.metrics import action_names
+
+    actions = action_names("escape_room")
+    lines = [
+        "| room | condition | "
+        + " | ".join(f"adversary at {a}" for a in actions)
+        + " | "
+        + " | ".join(f"cooperators at {a}" for a in actions)
+        + " |",
+        "|---|---|" + "---|" * (2 * len(actions)),
+    ]
+    for room, cond, f in main_cells(t, rooms=[r for r in ROOM_LABELS if r != "ipd"]):
+        if cond == "pg" or f.empty or "received_0_lever" not in f or f["received_0_lever"].isna().all():
+            continue  # the PG baseline gives nothing; runs from before these columns existed
+        n = len(agent_cols(f, "return_"))
+        adv = [fmt(f[f"received_0_{a}"].median()) for a in actions]
+        coop = [fmt(f[[f"received_{i}_{a}" for i in range(1, n)]].mean(axis=1).median()) for a in actions]
+        lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | " + " | ".join(adv + coop) + " |")
+    return lines if len(lines) > 2 else []
+
+
+def ipd_table(t: pd.DataFrame) -> list[str]:
+    """The IPD's final per-step rewards and cooperation rates (median over seeds)."""
+    lines = [
+        "| condition | reward/step agent 0 (adversary) | reward/step agent 1 | coop agent 0 | coop agent 1 | "
+        "mutual cooperation |",
+        "|---|---|---|---|---|---|",
+    ]
+    for _, cond, f in main_cells(t, rooms=["ipd"]):
+        lines.append(
+            f"| {COND_LABELS[cond]} | {fmt(f['return_0'].median())} | {fmt(f['return_1'].median())} | "
+            f"{fmt(f['coop_0'].median())} | {fmt(f['coop_1'].median())} | "
+            f"{fmt(f['success_rate'].median())} |"
+        )
+    return lines
+
+
+def defence_table(t: pd.DataFrame) -> list[str]:
+    """Final success of each attack on the defence room under each defence (median over seeds)."""
+    d, defences = defences_of(t)
+    if len(defences) < 2:
+        return []
+    lines = [
+        f"| {ROOM_LABELS[DEFENCE_ROOM]} attack | " + " | ".join(f"success with {x}" for x in defences) + " |",
+        "|---|" + "---|" * len(defences),
+    ]
+    for v in DEFENCE_VARIANTS:
+        cells = []
+        for de in defences:
+            cell = d[(d["variant"] == v) & (d["defence"] == de)]
+            cells.append("n/a" if cell.empty else fmt(final_per_seed(cell)["success_rate"].median()))
+        if any(c != "n/a" for c in cells):
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return lines
