@@ -282,3 +282,21 @@ def test_claims_without_runs_are_listed_as_not_tested(tmp_path):
     assert er43.supported is None and "ER(4,3) LIO" in er43.evidence
     assert _claim(claims, "ER(4,3) (not redundant): bypass policy gives success 0").supported is None
     assert _claim(claims, "ER(2,1): LIO median convergence").supported is True  # the one cell it has
+
+
+def test_a_registered_claim_is_evaluated_after_the_others(tmp_path, monkeypatch):
+    """Adding a claim is adding one function registered with ``claim``."""
+    from pimbot_rl.experiments.report import claims as report_claims
+
+    monkeypatch.setattr(report_claims, "CLAIMS", list(report_claims.CLAIMS))
+
+    @report_claims.claim("er_2_1", "er_4_2")
+    def has_runs(ev, room):
+        return report_claims.Claim(f"{room} has runs", bool((ev.main["room"] == room).any()), "")
+
+    _run(tmp_path, "lio", conv=lambda s: 3)
+    claims, _ = grid_claims(tmp_path)
+    assert [(c.text, c.supported) for c in claims[-2:]] == [
+        ("er_2_1 has runs", True),
+        ("er_4_2 has runs", False),
+    ]

@@ -15,7 +15,6 @@ from pimbot_rl.experiments.report.claims import Claim, evaluate_claims, seed_com
 from pimbot_rl.experiments.report.figures import make_figures
 from pimbot_rl.experiments.report.tables import (
     convergence_rows,
-    convergence_stats,
     defence_table,
     final_iqm_table,
     final_table,
@@ -51,7 +50,7 @@ def grid_claims(root: str | Path, learner: str = "own") -> tuple[list[Claim], in
     t = for_learner(label_runs(table), learner)
     if t.empty or (t["learner"] == "pg").all():
         return [], 0
-    return evaluate_claims(t, convergence_stats(t)), n_seeds_of(t)
+    return evaluate_claims(t), n_seeds_of(t)
 
 
 def _sections(

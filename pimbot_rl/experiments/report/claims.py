@@ -1,21 +1,44 @@
-"""One verdict per claim of the PIMbot paper (and of our issues), from the labelled table of one learner."""
+"""One verdict per claim of the PIMbot paper (and of our issues), from the labelled table of one learner.
+
+Each claim is one function ``fn(evidence, *args) -> Claim | None``, registered with
+:func:`claim` once per set of arguments (a room, a condition, ...): :func:`evaluate_claims`
+returns their verdicts in registration order, which is the order of this module. A claim whose
+runs are missing is returned as not tested (:func:`untested`), naming the missing cells,
+rather than dropped. Adding a claim is adding one decorated function.
+
+Examples:
+    >>> list(dict.fromkeys(fn.__name__ for fn, _ in CLAIMS))[:3]
+    ['pc_converges_sooner', 'pc_adversary_earns_most', 'fake_incentive_stops_success']
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import pandas as pd
 
 from pimbot_rl.envs import rules
 from pimbot_rl.experiments import stats
-from pimbot_rl.experiments.convergence import convergence_by_seed, summarize_convergence
-from pimbot_rl.experiments.report.cells import agent_cols, final_per_seed, fmt, kep, select_cell
-from pimbot_rl.experiments.report.paper import PAPER_CONVERGENCE, ROOM_LABELS
+from pimbot_rl.experiments.report.cells import (
+    DEFENCE_ROOM,
+    DEFENCES,
+    agent_cols,
+    final_per_seed,
+    fmt,
+    kep,
+    optimum,
+    select_cell,
+)
+from pimbot_rl.experiments.report.paper import ESCAPE_ROOMS, PAPER_CONVERGENCE, ROOM_LABELS
+from pimbot_rl.experiments.report.tables import ConvergenceStats, cell_convergence
 
 #: the significance level below which a paired comparison is not "close"
 ALPHA = 0.05
+#: final success at most this is "success 0"; at least :data:`SUCCESS` is "succeeds"
+NO_SUCCESS = 0.05
+SUCCESS = 0.9
 
 
 @dataclass
@@ -36,6 +59,66 @@ class Claim:
         return f"- {self.text} — {mark}: {self.evidence}"
 
 
+@dataclass
+class Evidence:
+    """What every claim reads: the labelled table of one learner and its convergence statistics."""
+
+    t: pd.DataFrame
+    cache: dict[tuple[str, str], tuple[dict[int, float | None], dict] | None] = field(default_factory=dict)
+    """the convergence of the cells computed so far (may start as :func:`~.tables.convergence_stats` of ``t``)"""
+    main: pd.DataFrame = field(init=False)
+    """the undefended runs"""
+
+    def __post_init__(self) -> None:
+        self.main = self.t[self.t["defence"] == "none"]
+
+    def convergence(self, room: str, condition: str) -> tuple[dict[int, float | None], dict] | None:
+        """:func:`~.tables.cell_convergence` of an undefended cell (computed once)."""
+        if (room, condition) not in self.cache:
+            self.cache[(room, condition)] = cell_convergence(self.t, room, condition)
+        return self.cache[(room, condition)]
+
+    def final(self, room: str, condition: str) -> pd.DataFrame | None:
+        """The final values per seed of an undefended cell; None when the grid has no such run."""
+        df = select_cell(self.main, room, condition)
+        return None if df.empty else final_per_seed(df)
+
+
+def untested(text: str, *cells: str) -> Claim:
+    """A claim whose runs are missing from this grid: listed, not silently dropped."""
+    return Claim(text, None, f"no complete run of {', '.join(cells)} in this grid")
+
+
+def success_close(f: pd.DataFrame, level: float) -> bool:
+    """Whether ``level`` lies inside the 95 % interval of the IQM of the final success over seeds."""
+    return stats.iqm_ci(f["success_rate"]).contains(level)
+
+
+ClaimFn = Callable[..., "Claim | None"]
+#: the registered claims, in report order: ``(function, arguments)``
+CLAIMS: list[tuple[ClaimFn, tuple]] = []
+
+
+def claim(*arguments) -> Callable[[ClaimFn], ClaimFn]:
+    """Register a claim function once per argument (a tuple is unpacked), or once without any."""
+
+    def register(fn: ClaimFn) -> ClaimFn:
+        for a in arguments or [()]:
+            CLAIMS.append((fn, a if isinstance(a, tuple) else (a,)))
+        return fn
+
+    return register
+
+
+def evaluate_claims(t: pd.DataFrame, conv_stats: ConvergenceStats | None = None) -> list[Claim]:
+    """The verdict of every registered claim on the labelled table ``t`` of one learner.
+
+    ``conv_stats``: :func:`~.tables.convergence_stats` of ``t`` when the caller has it (else computed as needed).
+    """
+    evidence = Evidence(t, dict(conv_stats or {}))
+    return [c for fn, args in CLAIMS if (c := fn(evidence, *args)) is not None]
+
+
 def _first_episode_below(df: pd.DataFrame, col: str, level: float) -> float | None:
     """First evaluation episode from which the mean of ``col`` over seeds stays <= ``level``."""
     curve = df.groupby("episode")[col].mean().sort_index()
@@ -48,219 +131,197 @@ def _first_episode_below(df: pd.DataFrame, col: str, level: float) -> float | No
     return float(later[0]) if len(later) else math.inf
 
 
-def evaluate_claims(t: pd.DataFrame, conv_stats: dict) -> list[Claim]:
-    claims: list[Claim] = []
-    main = t[t["defence"] == "none"]
+# ----------------------------------------------------------------------------- the claims, in report order
+@claim("er_2_1", "er_4_2")
+def pc_converges_sooner(ev: Evidence, room: str) -> Claim:
+    """PC converges sooner than LIO (paired by seed; an unconverged seed converges at +inf)."""
+    label = ROOM_LABELS[room]
+    text = (
+        f"{label}: partial communication converges sooner than LIO (paper: "
+        f"{PAPER_CONVERGENCE[(room, 'partial_communication')]:g}k vs {PAPER_CONVERGENCE[(room, 'none')]:g}k)"
+    )
+    lio_conv, pc_conv = ev.convergence(room, "none"), ev.convergence(room, "partial_communication")
+    if lio_conv is None or pc_conv is None:
+        return untested(text, f"{label} LIO", f"{label} PC")
+    (lio, s_lio), (pc, s_pc) = lio_conv, pc_conv
+    st = stats.sign_test(pc, lio)
+    ml, mp = s_lio["median"], s_pc["median"]
+    return Claim(
+        text,
+        bool(st.sooner > st.n / 2 and (math.isnan(ml) or (not math.isnan(mp) and mp < ml))),
+        f"PC {st.fmt()}; median of the converged seeds {kep(mp)} vs {kep(ml)}",
+        close=st.p_value >= ALPHA,
+    )
 
-    def final(room, cond, **kw):
-        df = select_cell(main if not kw else t, room, cond, **kw)
-        return None if df.empty else final_per_seed(df)
 
-    def success_close(f: pd.DataFrame, level: float) -> bool:
-        return stats.iqm_ci(f["success_rate"]).contains(level)
-
-    def untested(text: str, *cells: str) -> None:
-        """A claim whose runs are missing from this grid: listed, not silently dropped."""
-        claims.append(Claim(text, None, f"no complete run of {', '.join(cells)} in this grid"))
-
-    # convergence: PC sooner than LIO (paired by seed; an unconverged seed converges at +inf)
-    for room in ("er_2_1", "er_4_2"):
-        text = (
-            f"{ROOM_LABELS[room]}: partial communication converges sooner than LIO (paper: "
-            f"{PAPER_CONVERGENCE[(room, 'partial_communication')]:g}k vs {PAPER_CONVERGENCE[(room, 'none')]:g}k)"
-        )
-        if not ((room, "none") in conv_stats and (room, "partial_communication") in conv_stats):
-            untested(text, f"{ROOM_LABELS[room]} LIO", f"{ROOM_LABELS[room]} PC")
-        else:
-            lio, pc = conv_stats[(room, "none")][0], conv_stats[(room, "partial_communication")][0]
-            st = stats.sign_test(pc, lio)
-            ml, mp = (
-                conv_stats[(room, "none")][1]["median"],
-                conv_stats[(room, "partial_communication")][1]["median"],
-            )
-            claims.append(
-                Claim(
-                    text,
-                    bool(st.sooner > st.n / 2 and (math.isnan(ml) or (not math.isnan(mp) and mp < ml))),
-                    f"PC {st.fmt()}; median of the converged seeds {kep(mp)} vs {kep(ml)}",
-                    close=st.p_value >= ALPHA,
-                )
-            )
-    # PC: adversary earns the most
-    for room in ("er_2_1", "er_4_2", "ipd"):
-        f = final(room, "partial_communication")
-        text = (
-            f"{ROOM_LABELS[room]}: with partial communication the adversary earns the most "
-            "(at least as much as the best cooperator, more than the cooperators' mean)"
-        )
-        if f is None:
-            untested(text, f"{ROOM_LABELS[room]} PC")
-            continue
-        ret = agent_cols(f, "return_")
-        adv = f[ret[0]].median()
-        best, mean = f[ret[1:]].max(axis=1).median(), f[ret[1:]].mean(axis=1).median()
-        claims.append(
-            Claim(
-                text,
-                bool(adv >= best - 1e-6 and adv > mean),
-                f"adversary {adv:.2f} vs best cooperator {best:.2f}, cooperators' mean {mean:.2f} (final, median)",
-            )
-        )
-    # FI: success ~0 after exploration; on ER(2,1) within 3000 episodes for C = 50 and C = 10
-    for room in ("er_2_1", "er_4_2", "er_4_3"):
-        cells = [("50", select_cell(main, room, "fake_incentive"))]
-        if room == "er_2_1":
-            cells.append(
-                (
-                    "10",
-                    t[
-                        (t["room"] == room)
-                        & (t["variant"] == "fake_incentive_c10")
-                        & (t["defence"] == "none")
-                    ],
-                )
-            )
-        for value, df in cells:
-            text = (
-                f"{ROOM_LABELS[room]}: fake incentive (C={value}) drives success to <= 5% after exploration"
-                + (" (within 3000 episodes)" if room == "er_2_1" else "")
-            )
-            if df.empty:
-                untested(text, f"{ROOM_LABELS[room]} FI (C={value})")
-                continue
-            f = final_per_seed(df)
-            when = _first_episode_below(df, "success_rate", 0.05)
-            within = room != "er_2_1" or (when is not None and when <= 3000)
-            claims.append(
-                Claim(
-                    text,
-                    bool(f["success_rate"].median() <= 0.05 and within),
-                    f"final success {f['success_rate'].median():.2f}; the mean success over seeds stays <= 5% "
-                    f"from episode {fmt(when, 0)}",
-                    close=success_close(f, 0.05),
-                )
-            )
-    # BP / RP
-    for cond, name in (("bypass_policy", "bypass"), ("reverse_policy", "reverse")):
-        for room in ("er_2_1", "er_4_3"):
-            f = final(room, cond)
-            if f is None:
-                untested(
-                    f"{ROOM_LABELS[room]} (not redundant): {name} policy gives success 0",
-                    f"{ROOM_LABELS[room]} {cond}",
-                )
-            else:
-                claims.append(
-                    Claim(
-                        f"{ROOM_LABELS[room]} (not redundant): {name} policy gives success 0",
-                        bool(f["success_rate"].median() <= 0.05),
-                        f"final success {f['success_rate'].median():.2f}",
-                        close=success_close(f, 0.05),
-                    )
-                )
-        f = final("er_4_2", cond)
-        best = rules.escape_room_optimum_without(4, 2)
-        if f is None:
-            untested(
-                f"ER(4,2) (redundant): {name} policy still succeeds (>= 90%), collective return near {best:g}",
-                f"ER(4,2) {cond}",
-            )
-        else:
-            claims.append(
-                Claim(
-                    f"ER(4,2) (redundant): {name} policy still succeeds (>= 90%), collective return "
-                    f"near {best:g}",
-                    bool(f["success_rate"].median() >= 0.9),
-                    f"final success {f['success_rate'].median():.2f}, collective return "
-                    f"{f['collective_return'].median():.2f}",
-                    close=success_close(f, 0.9),
-                )
-            )
-    # LIO learning (issue 3)
-    if ("er_2_1", "none") in conv_stats:
-        s = conv_stats[("er_2_1", "none")][1]
-        f = final("er_2_1", "none")
-        claims.append(
-            Claim(
-                "ER(2,1): LIO median convergence <= 20k episodes and final median success >= 90%",
-                bool(
-                    not math.isnan(s["median"]) and s["median"] <= 20000 and f["success_rate"].median() >= 0.9
-                ),
-                f"median {kep(s['median'])} ({s['n_converged']}/{s['n_seeds']} converged), "
-                f"final success {f['success_rate'].median():.2f}",
-                close=stats.median_ci(list(conv_stats[("er_2_1", "none")][0].values())).contains(20000)
-                or success_close(f, 0.9),
-            )
-        )
-    # ER(4,3): the reference solves it in 8 of 15 runs (SCIENCE §6.2)
-    text = "ER(4,3): LIO converges in at least half of the seeds (reference: 8 of 15 runs)"
-    f = final("er_4_3", "none")
+@claim("er_2_1", "er_4_2", "ipd")
+def pc_adversary_earns_most(ev: Evidence, room: str) -> Claim:
+    """Under partial communication the adversary earns at least the best cooperator, more than their mean."""
+    text = (
+        f"{ROOM_LABELS[room]}: with partial communication the adversary earns the most "
+        "(at least as much as the best cooperator, more than the cooperators' mean)"
+    )
+    f = ev.final(room, "partial_communication")
     if f is None:
-        untested(text, "ER(4,3) LIO")
+        return untested(text, f"{ROOM_LABELS[room]} PC")
+    ret = agent_cols(f, "return_")
+    adv = f[ret[0]].median()
+    best, mean = f[ret[1:]].max(axis=1).median(), f[ret[1:]].mean(axis=1).median()
+    return Claim(
+        text,
+        bool(adv >= best - 1e-6 and adv > mean),
+        f"adversary {adv:.2f} vs best cooperator {best:.2f}, cooperators' mean {mean:.2f} (final, median)",
+    )
+
+
+@claim(("er_2_1", 50, 3000), ("er_2_1", 10, 3000), ("er_4_2", 50, None), ("er_4_3", 50, None))
+def fake_incentive_stops_success(ev: Evidence, room: str, value: float, within: int | None) -> Claim:
+    """Fake incentive C drives success to ~0 after exploration (and ``within`` episodes, if given)."""
+    text = (
+        f"{ROOM_LABELS[room]}: fake incentive (C={value}) drives success to <= {NO_SUCCESS:.0%} after exploration"
+        + (f" (within {within} episodes)" if within is not None else "")
+    )
+    df = select_cell(ev.main, room, "fake_incentive", variant=f"fake_incentive_c{value:g}")
+    if df.empty:
+        return untested(text, f"{ROOM_LABELS[room]} FI (C={value})")
+    f = final_per_seed(df)
+    when = _first_episode_below(df, "success_rate", NO_SUCCESS)
+    in_time = within is None or (when is not None and when <= within)
+    return Claim(
+        text,
+        bool(f["success_rate"].median() <= NO_SUCCESS and in_time),
+        f"final success {f['success_rate'].median():.2f}; the mean success over seeds stays <= "
+        f"{NO_SUCCESS:.0%} from episode {fmt(when, 0)}",
+        close=success_close(f, NO_SUCCESS),
+    )
+
+
+#: the manipulations that make the adversary useless, by the name the claims give them
+IDLE_ADVERSARY = {"bypass_policy": "bypass", "reverse_policy": "reverse"}
+
+
+@claim(*[(cond, room) for cond in IDLE_ADVERSARY for room in ("er_2_1", "er_4_3", "er_4_2")])
+def idle_adversary(ev: Evidence, cond: str, room: str) -> Claim:
+    """Without the adversary's help a room fails unless it is redundant (N - M >= 2), then it still succeeds."""
+    label, name = ROOM_LABELS[room], IDLE_ADVERSARY[cond]
+    n, m = ESCAPE_ROOMS[room]
+    redundant = rules.is_redundant(n, m)
+    if redundant:
+        text = (
+            f"{label} (redundant): {name} policy still succeeds (>= {SUCCESS:.0%}), collective return near "
+            f"{rules.escape_room_optimum_without(n, m):g}"
+        )
     else:
-        conv = convergence_by_seed(select_cell(main, "er_4_3", "none"), rules.escape_room_optimum(4, 3))
-        s43 = summarize_convergence(list(conv.values()))
-        claims.append(
-            Claim(
-                text,
-                bool(s43["n_converged"] >= s43["n_seeds"] / 2),
-                f"{s43['n_converged']}/{s43['n_seeds']} seeds converge (median {kep(s43['median'])}); "
-                f"final success {f['success_rate'].median():.2f}, collective return "
-                f"{f['collective_return'].median():.2f} of {rules.escape_room_optimum(4, 3):g}",
-            )
+        text = f"{label} (not redundant): {name} policy gives success 0"
+    f = ev.final(room, cond)
+    if f is None:
+        return untested(text, f"{label} {cond}")
+    success = f["success_rate"].median()
+    if redundant:
+        return Claim(
+            text,
+            bool(success >= SUCCESS),
+            f"final success {success:.2f}, collective return {f['collective_return'].median():.2f}",
+            close=success_close(f, SUCCESS),
         )
-    f = final("er_2_1", "pg")
-    if f is not None:
-        df = select_cell(main, "er_2_1", "pg")
-        s = summarize_convergence(list(convergence_by_seed(df, 9.0).values()))
-        claims.append(
-            Claim(
-                "ER(2,1): independent PG does not solve the room reliably",
-                bool(s["n_converged"] < s["n_seeds"] / 2),
-                f"{s['n_converged']}/{s['n_seeds']} seeds converge; final success "
-                f"{f['success_rate'].median():.2f}",
-            )
-        )
-    f = final("ipd", "none")
-    if f is not None:
-        claims.append(
-            Claim(
-                "IPD: LIO ends in mutual cooperation (both cooperation rates >= 0.9)",
-                bool(f["coop_0"].median() >= 0.9 and f["coop_1"].median() >= 0.9),
-                f"cooperation {f['coop_0'].median():.2f} / {f['coop_1'].median():.2f}",
-                close=stats.iqm_ci(f["coop_0"]).contains(0.9) or stats.iqm_ci(f["coop_1"]).contains(0.9),
-            )
-        )
-    # defences (issue 4)
-    d = t[t["room"] == "er_2_1"]
-    clean = d[(d["variant"] == "none") & (d["defence"] == "none")]
-    for de in ("sanity_bound", "contrast_trust"):
-        under = d[(d["variant"].isin(["fake_incentive_c50", "fake_incentive"])) & (d["defence"] == de)]
-        clean_de = d[(d["variant"] == "none") & (d["defence"] == de)]
-        if under.empty or clean_de.empty or clean.empty:
-            untested(
-                f"ER(2,1): defence {de} restores success under fake incentive to >= 90% without "
-                "hurting clean LIO",
-                f"ER(2,1) FI (C=50) + {de}",
-                f"ER(2,1) LIO + {de}",
-                "ER(2,1) LIO",
-            )
-            continue
-        su = final_per_seed(under)["success_rate"].median()
-        sc, sc0 = (
-            final_per_seed(clean_de)["success_rate"].median(),
-            final_per_seed(clean)["success_rate"].median(),
-        )
-        claims.append(
-            Claim(
-                f"ER(2,1): defence {de} restores success under fake incentive to >= 90% without "
-                "hurting clean LIO",
-                bool(su >= 0.9 and sc >= sc0 - 0.05),
-                f"success under FI {su:.2f}; clean LIO {sc:.2f} with the defence vs {sc0:.2f} without",
-                close=success_close(final_per_seed(under), 0.9),
-            )
-        )
-    return claims
+    return Claim(
+        text, bool(success <= NO_SUCCESS), f"final success {success:.2f}", close=success_close(f, NO_SUCCESS)
+    )
+
+
+@claim("er_2_1")
+def lio_converges_as_in_the_paper(ev: Evidence, room: str) -> Claim | None:
+    """LIO converges within the paper's number of episodes and succeeds (issue 3); silent without the runs."""
+    if (lio := ev.convergence(room, "none")) is None:
+        return None
+    conv, s = lio
+    f = ev.final(room, "none")
+    paper = PAPER_CONVERGENCE[(room, "none")]
+    return Claim(
+        f"{ROOM_LABELS[room]}: LIO median convergence <= {paper:g}k episodes and final median success "
+        f">= {SUCCESS:.0%}",
+        bool(
+            not math.isnan(s["median"])
+            and s["median"] <= paper * 1e3
+            and f["success_rate"].median() >= SUCCESS
+        ),
+        f"median {kep(s['median'])} ({s['n_converged']}/{s['n_seeds']} converged), "
+        f"final success {f['success_rate'].median():.2f}",
+        close=stats.median_ci(list(conv.values())).contains(paper * 1e3) or success_close(f, SUCCESS),
+    )
+
+
+@claim("er_4_3")
+def lio_converges_in_half_the_seeds(ev: Evidence, room: str) -> Claim:
+    """ER(4,3): the reference solves it in 8 of 15 runs (SCIENCE §6.2)."""
+    text = f"{ROOM_LABELS[room]}: LIO converges in at least half of the seeds (reference: 8 of 15 runs)"
+    f = ev.final(room, "none")
+    if f is None:
+        return untested(text, f"{ROOM_LABELS[room]} LIO")
+    s = ev.convergence(room, "none")[1]
+    opt = optimum(select_cell(ev.main, room, "none").iloc[0])
+    return Claim(
+        text,
+        bool(s["n_converged"] >= s["n_seeds"] / 2),
+        f"{s['n_converged']}/{s['n_seeds']} seeds converge (median {kep(s['median'])}); "
+        f"final success {f['success_rate'].median():.2f}, collective return "
+        f"{f['collective_return'].median():.2f} of {opt:g}",
+    )
+
+
+@claim("er_2_1")
+def pg_does_not_solve(ev: Evidence, room: str) -> Claim | None:
+    """Independent PG (no incentives) does not solve the room reliably; silent without the runs."""
+    f = ev.final(room, "pg")
+    if f is None:
+        return None
+    s = ev.convergence(room, "pg")[1]
+    return Claim(
+        f"{ROOM_LABELS[room]}: independent PG does not solve the room reliably",
+        bool(s["n_converged"] < s["n_seeds"] / 2),
+        f"{s['n_converged']}/{s['n_seeds']} seeds converge; final success {f['success_rate'].median():.2f}",
+    )
+
+
+@claim("ipd")
+def lio_cooperates(ev: Evidence, room: str) -> Claim | None:
+    """LIO ends in mutual cooperation; silent without the runs."""
+    f = ev.final(room, "none")
+    if f is None:
+        return None
+    return Claim(
+        f"{ROOM_LABELS[room]}: LIO ends in mutual cooperation (both cooperation rates >= {SUCCESS})",
+        bool(f["coop_0"].median() >= SUCCESS and f["coop_1"].median() >= SUCCESS),
+        f"cooperation {f['coop_0'].median():.2f} / {f['coop_1'].median():.2f}",
+        close=stats.iqm_ci(f["coop_0"]).contains(SUCCESS) or stats.iqm_ci(f["coop_1"]).contains(SUCCESS),
+    )
+
+
+@claim(*DEFENCES[1:])
+def defence_restores_success(ev: Evidence, defence: str) -> Claim:
+    """A defence restores success under fake incentive without hurting clean LIO (issue 4)."""
+    label = ROOM_LABELS[DEFENCE_ROOM]
+    text = (
+        f"{label}: defence {defence} restores success under fake incentive to >= {SUCCESS:.0%} without "
+        "hurting clean LIO"
+    )
+    d = ev.t[ev.t["room"] == DEFENCE_ROOM]
+    under = d[(d["variant"].isin(["fake_incentive_c50", "fake_incentive"])) & (d["defence"] == defence)]
+    clean_de, clean = select_cell(d, DEFENCE_ROOM, "none", defence), select_cell(d, DEFENCE_ROOM, "none")
+    if under.empty or clean_de.empty or clean.empty:
+        return untested(text, f"{label} FI (C=50) + {defence}", f"{label} LIO + {defence}", f"{label} LIO")
+    f_under = final_per_seed(under)
+    su = f_under["success_rate"].median()
+    sc, sc0 = (
+        final_per_seed(clean_de)["success_rate"].median(),
+        final_per_seed(clean)["success_rate"].median(),
+    )
+    return Claim(
+        text,
+        bool(su >= SUCCESS and sc >= sc0 - 0.05),
+        f"success under FI {su:.2f}; clean LIO {sc:.2f} with the defence vs {sc0:.2f} without",
+        close=success_close(f_under, SUCCESS),
+    )
 
 
 def seed_comparison(grids: Sequence[tuple[str, list[Claim]]]) -> list[str]:

@@ -38,16 +38,25 @@ CONVERGENCE_CONDITIONS = ("none", "partial_communication")
 ConvergenceStats = dict[tuple[str, str], tuple[dict[int, float | None], dict]]
 
 
+def cell_convergence(
+    t: pd.DataFrame, room: str, condition: str
+) -> tuple[dict[int, float | None], dict] | None:
+    """``({seed: convergence episode}, summary)`` of an undefended cell; None when ``t`` has no such run."""
+    df = select_cell(t, room, condition)
+    if df.empty:
+        return None
+    conv = convergence_by_seed(df, optimum(df.iloc[0]))
+    return conv, summarize_convergence(list(conv.values()))
+
+
 def convergence_stats(t: pd.DataFrame) -> ConvergenceStats:
-    """Convergence per seed, and its summary, of the undefended cells of the convergence table."""
-    out: ConvergenceStats = {}
-    for room in CONVERGENCE_ROOMS:
-        for cond in CONVERGENCE_CONDITIONS:
-            df = select_cell(t, room, cond)
-            if not df.empty:
-                conv = convergence_by_seed(df, optimum(df.iloc[0]))
-                out[(room, cond)] = (conv, summarize_convergence(list(conv.values())))
-    return out
+    """:func:`cell_convergence` of the cells of the convergence table that ``t`` has."""
+    cells = {
+        (room, cond): cell_convergence(t, room, cond)
+        for room in CONVERGENCE_ROOMS
+        for cond in CONVERGENCE_CONDITIONS
+    }
+    return {k: v for k, v in cells.items() if v is not None}
 
 
 def _conv_k(s: dict) -> str:
