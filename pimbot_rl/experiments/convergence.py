@@ -15,8 +15,23 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pimbot_rl.envs.games import Game, game_of
+
 WINDOW = 5
 THRESHOLD = 0.9
+
+
+def has_convergence(game: Game) -> bool:
+    """Whether convergence applies to ``game``: it is defined on an episode's collective return.
+
+    A per-round game (the IPD) reports per-round rewards whose optimum is no target to reach
+    90 % of, so it has no convergence episode.
+
+    Examples:
+        >>> has_convergence(game_of("escape_room")), has_convergence(game_of("ipd"))
+        (True, False)
+    """
+    return not game.per_round
 
 
 def convergence_episode(
@@ -93,19 +108,18 @@ def summarize_convergence(values: Sequence[float | None]) -> dict[str, float]:
 
 
 def summarize_run(run_dir: str | Path) -> str:
-    """A few human-readable lines on a finished Escape Room run (used by ``quickstart``)."""
+    """A few human-readable lines on a finished run (used by ``quickstart``)."""
     import yaml
 
     run_dir = Path(run_dir)
     cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
     df = pd.read_csv(run_dir / "eval.csv")
     env = cfg["env"]
-    if env["kind"] == "ipd":
+    game = game_of(env["kind"])
+    if not has_convergence(game):
         last = df[df.episode == df.episode.max()]
         return f"IPD: final mean cooperation {last.filter(regex=r'^coop_[0-9]+$').mean().mean():.2f}"
-    from pimbot_rl.envs.rules import escape_room_optimum
-
-    opt = escape_room_optimum(env["n_agents"], env["min_at_lever"])
+    opt = game.optimum(env["n_agents"], env["min_at_lever"])
     conv = convergence_by_seed(df, opt)
     s = summarize_convergence(list(conv.values()))
     last = df[df.episode == df.episode.max()]

@@ -14,7 +14,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from pimbot_rl.envs import rules
+from pimbot_rl.envs.games import Game, game_of
 from pimbot_rl.experiments.report.paper import COND_LABELS, ROOM_LABELS
 
 FINAL_EVALS = 5
@@ -50,10 +50,15 @@ def label_runs(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def optimum(room_cfg: pd.Series) -> float:
-    """The optimum collective return of the room of one row of the table."""
-    if room_cfg["env.kind"] == "ipd":
-        return rules.ipd_optimum_per_step()
-    return rules.escape_room_optimum(int(room_cfg["env.n_agents"]), int(room_cfg["env.min_at_lever"]))
+    """The optimum collective return of the room of one row of the table (:meth:`Game.optimum`)."""
+    return game_of(room_cfg["env.kind"]).optimum(
+        int(room_cfg["env.n_agents"]), int(room_cfg["env.min_at_lever"])
+    )
+
+
+def room_game(t: pd.DataFrame, room: str) -> Game:
+    """The game that ``room`` plays (the env kind of its runs in ``t``)."""
+    return game_of(t.loc[t["room"] == room, "env.kind"].iloc[0])
 
 
 def final_per_seed(df: pd.DataFrame, n_last: int = FINAL_EVALS) -> pd.DataFrame:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from pimbot_rl.experiments.convergence import has_convergence
 from pimbot_rl.experiments.report.cells import (
     DEFENCE_ROOM,
     DEFENCE_VARIANTS,
@@ -13,6 +14,7 @@ from pimbot_rl.experiments.report.cells import (
     conditions_of,
     defences_of,
     optimum,
+    room_game,
     rooms_of,
     select_cell,
 )
@@ -36,22 +38,23 @@ def _save(fig, path: Path, dpi: int) -> Path:
     return path
 
 
-def _curves(plt, main: pd.DataFrame, rooms: list[str], metric: str, ylabel: str, path: Path) -> Path:
-    """One panel per room, one curve per condition."""
+#: the y label of success for each :attr:`~pimbot_rl.envs.games.Game.success_rule`
+SUCCESS_LABELS = {"door": "success rate", "mutual_cooperation": "mutual cooperation rate"}
+
+
+def _curves(plt, main: pd.DataFrame, rooms: list[str], metric: str, ylabel: str | None, path: Path) -> Path:
+    """One panel per room, one curve per condition (``ylabel`` None: the room's success label)."""
     fig, axes = plt.subplots(1, len(rooms), figsize=(4.2 * len(rooms), 3.2), squeeze=False)
     for ax, room in zip(axes[0], rooms):
         for cond in conditions_of(main[main["room"] == room]):
             _band(ax, select_cell(main, room, cond), metric, COND_LABELS[cond])
-        if metric == "collective_return" and room != "ipd":
+        game = room_game(main, room)
+        if metric == "collective_return" and has_convergence(game):  # the optimum convergence refers to
             opt = optimum(main[main["room"] == room].iloc[0])
             ax.axhline(opt, ls=":", c="k", lw=0.8)
-        if metric == "success_rate" and room == "ipd":
-            ylabel_room = "mutual cooperation rate"
-        else:
-            ylabel_room = ylabel
         ax.set_title(ROOM_LABELS.get(room, room))
         ax.set_xlabel("episode")
-        ax.set_ylabel(ylabel_room)
+        ax.set_ylabel(SUCCESS_LABELS[game.success_rule] if metric == "success_rate" else ylabel)
     for ax in axes[0]:  # every panel says which curve is which (rooms have different conditions)
         ax.legend(fontsize=6, loc="best")
     return _save(fig, path, dpi=80)
@@ -114,7 +117,7 @@ def make_figures(t: pd.DataFrame, fig_dir: Path) -> list[Path]:
         _curves(
             plt, main, rooms, "collective_return", "collective extrinsic return", fig_dir / "collective.png"
         ),
-        _curves(plt, main, rooms, "success_rate", "success rate", fig_dir / "success.png"),
+        _curves(plt, main, rooms, "success_rate", None, fig_dir / "success.png"),
         _per_agent(plt, main, rooms, fig_dir / "per_agent.png"),
     ]
     d, defences = defences_of(t)

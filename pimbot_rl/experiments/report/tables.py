@@ -11,6 +11,7 @@ import math
 
 import pandas as pd
 
+from pimbot_rl.envs.games import ESCAPE_ROOM
 from pimbot_rl.experiments import stats
 from pimbot_rl.experiments.convergence import convergence_by_seed, summarize_convergence
 from pimbot_rl.experiments.report.cells import (
@@ -22,6 +23,8 @@ from pimbot_rl.experiments.report.cells import (
     fmt,
     main_cells,
     optimum,
+    room_game,
+    rooms_of,
     select_cell,
 )
 from pimbot_rl.experiments.report.paper import (
@@ -142,9 +145,7 @@ def final_iqm_table(t: pd.DataFrame) -> list[str]:
 
 def received_table(t: pd.DataFrame) -> list[str]:
     """Escape Room: final incentive received per action taken (``received_<i>_<action>``)."""
-    from pimbot_rl.trainers.metrics import action_names
-
-    actions = action_names("escape_room")
+    actions = ESCAPE_ROOM.action_names
     lines = [
         "| room | condition | "
         + " | ".join(f"adversary at {a}" for a in actions)
@@ -153,8 +154,10 @@ def received_table(t: pd.DataFrame) -> list[str]:
         + " |",
         "|---|---|" + "---|" * (2 * len(actions)),
     ]
-    for room, cond, f in main_cells(t, rooms=[r for r in ROOM_LABELS if r != "ipd"]):
-        if cond == "pg" or f.empty or "received_0_lever" not in f or f["received_0_lever"].isna().all():
+    first = f"received_0_{actions[0]}"
+    rooms = [r for r in rooms_of(t) if room_game(t, r).action_names == actions]  # the rooms these columns fit
+    for room, cond, f in main_cells(t, rooms=rooms):
+        if cond == "pg" or f.empty or first not in f or f[first].isna().all():
             continue  # the PG baseline gives nothing; runs from before these columns existed
         n = len(agent_cols(f, "return_"))
         adv = [fmt(f[f"received_0_{a}"].median()) for a in actions]
