@@ -10,9 +10,11 @@ import pandas as pd
 
 from pimbot_rl.experiments import stats
 from pimbot_rl.experiments.aggregate import RunRecord, collect, problems
-from pimbot_rl.experiments.report.cells import FINAL_EVALS, for_learner, label_runs, n_seeds_of
-from pimbot_rl.experiments.report.claims import Claim, evaluate_claims, seed_comparison
+from pimbot_rl.experiments.convergence import THRESHOLD, WINDOW
+from pimbot_rl.experiments.report.cells import DEFENCE_ROOM, FINAL_EVALS, for_learner, label_runs, n_seeds_of
+from pimbot_rl.experiments.report.claims import ALPHA, Claim, evaluate_claims, seed_comparison
 from pimbot_rl.experiments.report.figures import make_figures
+from pimbot_rl.experiments.report.paper import ROOM_LABELS
 from pimbot_rl.experiments.report.tables import (
     convergence_rows,
     defence_table,
@@ -28,6 +30,11 @@ LEARNERS = {
     "own": ("lio", "per-giver incentive update, the paper's description"),
     "coupled": ("lio_reference", "coupled incentive updates, as the reference code runs them"),
 }
+
+
+def learner_preset(update: str) -> str:
+    """The ``reproduce --algorithm`` preset of a run's ``algorithm.incentive_update``."""
+    return LEARNERS.get(update, (update,))[0]
 
 
 def learner_label(update: str) -> str:
@@ -53,6 +60,13 @@ def grid_claims(root: str | Path, learner: str = "own") -> tuple[list[Claim], in
     return evaluate_claims(t), n_seeds_of(t)
 
 
+def _section(heading: str, rows: Sequence[str], *intro: str) -> list[str]:
+    """A Markdown section: its heading, an optional intro paragraph and its rows; nothing without rows."""
+    if not rows:
+        return []
+    return [heading, "", *([*intro, ""] if intro else []), *rows, ""]
+
+
 def _sections(
     t: pd.DataFrame,
     report_dir: Path,
@@ -62,8 +76,7 @@ def _sections(
     h: str,
 ) -> tuple[list[str], list[Claim]]:
     """The report body for the runs of one learner (``t`` is already restricted to them)."""
-    preset = LEARNERS.get(update, (update,))[0]
-    tag = f" · learner `{preset}`"
+    tag = f" · learner `{learner_preset(update)}`"
     figs = make_figures(t, report_dir / fig_sub)
     conv_lines, conv_stats = convergence_rows(t)
     claims = evaluate_claims(t, conv_stats)
@@ -72,76 +85,59 @@ def _sections(
         f"Every table below uses the runs of the learner {learner_label(update)} ({n} seeds per run); "
         "the PG baseline gives no incentives and is the same for every learner.",
         "",
-        f"{h} Claims{tag}",
-        "",
-        *[c.line() + (" (close)" if c.close else "") for c in claims],
-        "",
-        '"(close)": the statistics do not settle the claim: its paired sign test has p >= 0.05, or its '
-        "threshold lies inside the 95% CI of the IQM over seeds.",
-        "",
     ]
-    if extra:
-        lines += [
-            f"{h} Verdicts by seed count{tag}",
+    lines += _section(
+        f"{h} Claims{tag}",
+        [
+            *[c.line() + (" (close)" if c.close else "") for c in claims],
             "",
+            f'"(close)": the statistics do not settle the claim: its paired sign test has p >= {ALPHA:g}, or its '
+            "threshold lies inside the 95% CI of the IQM over seeds.",
+        ],
+    )
+    if extra:
+        lines += _section(
+            f"{h} Verdicts by seed count{tag}",
+            seed_comparison([(f"{n} seeds (this grid)", claims), *extra]),
             "The claims that are close (or whose verdicts differ), in this grid and in the grids given by "
             "`pimbot-rl reproduce --extra-seeds DIR` (DIR: the `--out` of a grid run with another "
             "`--seeds`; shown relative to this grid's `--out`).",
-            "",
-            *seed_comparison([(f"{n} seeds (this grid)", claims), *extra]),
-            "",
-        ]
-    lines += [
-        f"{h} Convergence{tag} (docs/SCIENCE.md §5.4: first evaluation whose 5-evaluation trailing mean of the collective "
-        "extrinsic return is >= 90% of the optimum)",
-        "",
-        *conv_lines,
-        "",
-    ]
-    paired = paired_rows(conv_stats)
-    if paired:
-        lines += [
-            f"{h} PC vs LIO paired by seed{tag}",
-            "",
-            "A seed that never converged counts as converging at +∞; a seed where both runs converge at "
-            "the same evaluation, or neither converges, is a tie and is left out of the sign test "
-            "(p = 2·Σ_{i ≤ min(k, n−k)} C(n, i)/2ⁿ over the n untied seeds).",
-            "",
-            *paired,
-            "",
-        ]
-    lines += [
-        f"{h} Final values{tag} (median over seeds of the mean of the last 5 evaluations)",
-        "",
-        *final_table(t),
-        "",
+        )
+    lines += _section(
+        f"{h} Convergence{tag} (docs/SCIENCE.md §5.4: first evaluation whose {WINDOW}-evaluation trailing mean of "
+        f"the collective extrinsic return is >= {THRESHOLD:.0%} of the optimum)",
+        conv_lines,
+    )
+    lines += _section(
+        f"{h} PC vs LIO paired by seed{tag}",
+        paired_rows(conv_stats),
+        "A seed that never converged counts as converging at +∞; a seed where both runs converge at "
+        "the same evaluation, or neither converges, is a tie and is left out of the sign test "
+        "(p = 2·Σ_{i ≤ min(k, n−k)} C(n, i)/2ⁿ over the n untied seeds).",
+    )
+    lines += _section(
+        f"{h} Final values{tag} (median over seeds of the mean of the last {FINAL_EVALS} evaluations)",
+        final_table(t),
+    )
+    lines += _section(
         f"{h} Final success and collective return{tag}: IQM over seeds with 95% stratified-bootstrap CI",
-        "",
+        final_iqm_table(t),
         f"Interquartile mean over seeds of each seed's final value (mean of its last {FINAL_EVALS} "
         f"evaluations); percentile interval of {stats.REPS} bootstrap resamples of the seeds, stratified "
         "by (room, condition) as rliable does.",
-        "",
-        *final_iqm_table(t),
-        "",
-    ]
-    rec = received_table(t)
-    if rec:
-        lines += [
-            f"{h} Incentive received per action taken{tag} (final, median over seeds; eval.csv "
-            "`received_<i>_<action>`)",
-            "",
-            "What the other agents pay an agent at the steps where it takes each action (the adversary is "
-            "agent 0; cooperators: the mean over the others).",
-            "",
-            *rec,
-            "",
-        ]
-    ipd = ipd_table(t)
-    if len(ipd) > 2:
-        lines += [f"{h} IPD{tag} (per-step rewards, cooperation rates)", "", *ipd, ""]
-    dt = defence_table(t)
-    if dt:
-        lines += [f"{h} Defences on ER(2,1){tag} (final success, median over seeds)", "", *dt, ""]
+    )
+    lines += _section(
+        f"{h} Incentive received per action taken{tag} (final, median over seeds; eval.csv "
+        "`received_<i>_<action>`)",
+        received_table(t),
+        "What the other agents pay an agent at the steps where it takes each action (the adversary is "
+        "agent 0; cooperators: the mean over the others).",
+    )
+    lines += _section(f"{h} IPD{tag} (per-step rewards, cooperation rates)", ipd_table(t))
+    lines += _section(
+        f"{h} Defences on {ROOM_LABELS[DEFENCE_ROOM]}{tag} (final success, median over seeds)",
+        defence_table(t),
+    )
     lines += [f"{h} Figures{tag}", ""]
     for f in figs:
         lines.append(f"![{f.stem}]({Path(os.path.relpath(f, report_dir)).as_posix()})")
@@ -185,13 +181,13 @@ def build_report(
         found = sorted(set(t["learner"]) - {"pg"})
         chosen = [learner] if learner is not None else (found or ["own"])
         if learner is not None and set(found) - {learner}:
-            others = ", ".join(f"`{LEARNERS.get(x, (x,))[0]}`" for x in sorted(set(found) - {learner}))
+            others = ", ".join(f"`{learner_preset(x)}`" for x in sorted(set(found) - {learner}))
             lines += [f"Runs of other learners under the runs' root ({others}) are not used here.", ""]
         for update in chosen:
             tl = for_learner(t, update)
             h = "##" if len(chosen) == 1 else "###"
             if len(chosen) > 1:
-                lines += [f"## Learner `{LEARNERS.get(update, (update,))[0]}`", ""]
+                lines += [f"## Learner `{learner_preset(update)}`", ""]
             if (tl["learner"] != "pg").sum() == 0:
                 lines += [
                     f"No complete runs of the learner {learner_label(update)} under the runs' root.",

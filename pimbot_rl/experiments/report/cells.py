@@ -127,7 +127,22 @@ def n_seeds_of(t: pd.DataFrame) -> int:
     return int(lio.groupby("run_dir")["seed"].nunique().max()) if not lio.empty else 0
 
 
-# ----------------------------------------------------------------------------- numbers as text
+# ----------------------------------------------------------------------------- Markdown text
+def md_header(*columns: str) -> list[str]:
+    """The first two lines of a Markdown table.
+
+    Examples:
+        >>> md_header("room", "success")
+        ['| room | success |', '|---|---|']
+    """
+    return [md_row(*columns), "|" + "---|" * len(columns)]
+
+
+def md_row(*cells: object) -> str:
+    """One row of a Markdown table."""
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
 def fmt(x: float, digits: int = 2) -> str:
     """``x`` with ``digits`` decimals; ``n/a`` for None or NaN."""
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"

@@ -28,17 +28,21 @@ from pimbot_rl.experiments.report.cells import (
     final_per_seed,
     fmt,
     kep,
+    md_header,
+    md_row,
     optimum,
     select_cell,
 )
 from pimbot_rl.experiments.report.paper import ESCAPE_ROOMS, PAPER_CONVERGENCE, ROOM_LABELS
-from pimbot_rl.experiments.report.tables import ConvergenceStats, cell_convergence
+from pimbot_rl.experiments.report.tables import Convergence, ConvergenceStats, cell_convergence
 
 #: the significance level below which a paired comparison is not "close"
 ALPHA = 0.05
 #: final success at most this is "success 0"; at least :data:`SUCCESS` is "succeeds"
 NO_SUCCESS = 0.05
 SUCCESS = 0.9
+#: a defence does not hurt clean LIO when it lowers its final success by at most this
+HARMLESS = 0.05
 
 
 @dataclass
@@ -64,7 +68,7 @@ class Evidence:
     """What every claim reads: the labelled table of one learner and its convergence statistics."""
 
     t: pd.DataFrame
-    cache: dict[tuple[str, str], tuple[dict[int, float | None], dict] | None] = field(default_factory=dict)
+    cache: dict[tuple[str, str], Convergence | None] = field(default_factory=dict)
     """the convergence of the cells computed so far (may start as :func:`~.tables.convergence_stats` of ``t``)"""
     main: pd.DataFrame = field(init=False)
     """the undefended runs"""
@@ -72,7 +76,7 @@ class Evidence:
     def __post_init__(self) -> None:
         self.main = self.t[self.t["defence"] == "none"]
 
-    def convergence(self, room: str, condition: str) -> tuple[dict[int, float | None], dict] | None:
+    def convergence(self, room: str, condition: str) -> Convergence | None:
         """:func:`~.tables.cell_convergence` of an undefended cell (computed once)."""
         if (room, condition) not in self.cache:
             self.cache[(room, condition)] = cell_convergence(self.t, room, condition)
@@ -318,7 +322,7 @@ def defence_restores_success(ev: Evidence, defence: str) -> Claim:
     )
     return Claim(
         text,
-        bool(su >= SUCCESS and sc >= sc0 - 0.05),
+        bool(su >= SUCCESS and sc >= sc0 - HARMLESS),
         f"success under FI {su:.2f}; clean LIO {sc:.2f} with the defence vs {sc0:.2f} without",
         close=success_close(f_under, SUCCESS),
     )
@@ -347,15 +351,14 @@ def seed_comparison(grids: Sequence[tuple[str, list[Claim]]]) -> list[str]:
             "—" if c is None else f"{mark[c.supported]}{' (close)' if c.close else ''}: {c.evidence}"
             for c in cs
         ]
-        rows.append(f"| {text} | " + " | ".join(cells) + " |")
+        rows.append(md_row(text, *cells))
     if not rows:
         grids_txt = ", ".join(label for label, _ in grids)
         return [
-            f"No claim is close in any grid ({grids_txt}): every sign test has p < 0.05, no threshold lies "
+            f"No claim is close in any grid ({grids_txt}): every sign test has p < {ALPHA:g}, no threshold lies "
             "inside a 95% CI, and the grids agree on every verdict."
         ]
     return [
-        "| claim | " + " | ".join(label for label, _ in grids) + " |",
-        "|---|" + "---|" * len(grids),
+        *md_header("claim", *(label for label, _ in grids)),
         *rows,
     ]

@@ -22,6 +22,8 @@ from pimbot_rl.experiments.report.cells import (
     final_per_seed,
     fmt,
     main_cells,
+    md_header,
+    md_row,
     optimum,
     room_game,
     rooms_of,
@@ -37,13 +39,13 @@ from pimbot_rl.experiments.report.paper import (
 #: the rooms and conditions of the convergence table (the paper's, and ER(4,3))
 CONVERGENCE_ROOMS = ("er_4_2", "er_2_1", "er_4_3")
 CONVERGENCE_CONDITIONS = ("none", "partial_communication")
-#: ``{(room, condition): ({seed: convergence episode}, summary)}``, see :func:`convergence_stats`
-ConvergenceStats = dict[tuple[str, str], tuple[dict[int, float | None], dict]]
+#: the convergence of a cell: ``({seed: convergence episode}, summary)``, see :func:`cell_convergence`
+Convergence = tuple[dict[int, float | None], dict]
+#: ``{(room, condition): Convergence}``, see :func:`convergence_stats`
+ConvergenceStats = dict[tuple[str, str], Convergence]
 
 
-def cell_convergence(
-    t: pd.DataFrame, room: str, condition: str
-) -> tuple[dict[int, float | None], dict] | None:
+def cell_convergence(t: pd.DataFrame, room: str, condition: str) -> Convergence | None:
     """``({seed: convergence episode}, summary)`` of an undefended cell; None when ``t`` has no such run."""
     df = select_cell(t, room, condition)
     if df.empty:
@@ -73,30 +75,38 @@ def _conv_k(s: dict) -> str:
 
 def convergence_rows(t: pd.DataFrame) -> tuple[list[str], ConvergenceStats]:
     """The convergence table and :func:`convergence_stats`."""
-    lines = [
-        "| room | method | ours: median [IQR] ×10³ (converged/seeds) | paper ×10³ | official logs ×10³ | "
-        "ours: median of all seeds, unconverged = ∞ [95% bootstrap CI] ×10³ |",
-        "|---|---|---|---|---|---|",
-    ]
+    lines = md_header(
+        "room",
+        "method",
+        "ours: median [IQR] ×10³ (converged/seeds)",
+        "paper ×10³",
+        "official logs ×10³",
+        "ours: median of all seeds, unconverged = ∞ [95% bootstrap CI] ×10³",
+    )
     conv_stats = convergence_stats(t)
     for (room, cond), (conv, s) in conv_stats.items():
-        ci = stats.median_ci(list(conv.values()))
         paper, official = PAPER_CONVERGENCE.get((room, cond)), OFFICIAL_CONVERGENCE.get((room, cond))
         lines.append(
-            f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {_conv_k(s)} | "
-            f"{'–' if paper is None else f'{paper:g}'} | {'–' if official is None else f'{official:g}'} | "
-            f"{ci.fmt(1, scale=1e3)} |"
+            md_row(
+                ROOM_LABELS[room],
+                COND_LABELS[cond],
+                _conv_k(s),
+                "–" if paper is None else f"{paper:g}",
+                "–" if official is None else f"{official:g}",
+                stats.median_ci(list(conv.values())).fmt(1, scale=1e3),
+            )
         )
     return lines, conv_stats
 
 
 def paired_rows(conv_stats: ConvergenceStats) -> list[str]:
-    """PC vs LIO convergence paired by seed (an unconverged seed converges at +∞)."""
-    lines = [
-        "| room | PC sooner / later / tied (paired seeds) | exact two-sided sign test p | "
-        "median over seeds of LIO − PC ×10³ |",
-        "|---|---|---|---|",
-    ]
+    """PC vs LIO convergence paired by seed (an unconverged seed converges at +∞); [] without both."""
+    lines = md_header(
+        "room",
+        "PC sooner / later / tied (paired seeds)",
+        "exact two-sided sign test p",
+        "median over seeds of LIO − PC ×10³",
+    )
     for room in ("er_4_2", "er_2_1"):
         if (room, "none") in conv_stats and (room, "partial_communication") in conv_stats:
             st = stats.sign_test(
@@ -105,55 +115,76 @@ def paired_rows(conv_stats: ConvergenceStats) -> list[str]:
             d = st.median_difference
             diff = ("∞" if d > 0 else "−∞") if math.isinf(d) else fmt(d / 1e3, 1)
             lines.append(
-                f"| {ROOM_LABELS[room]} | {st.sooner} / {st.later} / {st.ties} of {st.n} | "
-                f"{st.p_value:.3g} | {diff} |"
+                md_row(
+                    ROOM_LABELS[room],
+                    f"{st.sooner} / {st.later} / {st.ties} of {st.n}",
+                    f"{st.p_value:.3g}",
+                    diff,
+                )
             )
     return lines if len(lines) > 2 else []
 
 
 def final_table(t: pd.DataFrame) -> list[str]:
     """Final success, returns and incentives of every undefended cell (median over seeds)."""
-    lines = [
-        "| room | condition | success | collective return | adversary extrinsic | adversary total | "
-        "cooperators extrinsic | cooperators total | adversary given | adversary received |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    lines = md_header(
+        "room",
+        "condition",
+        "success",
+        "collective return",
+        "adversary extrinsic",
+        "adversary total",
+        "cooperators extrinsic",
+        "cooperators total",
+        "adversary given",
+        "adversary received",
+    )
     for room, cond, f in main_cells(t):
         ret, tot = agent_cols(f, "return_"), agent_cols(f, "total_return_")
         lines.append(
-            f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {fmt(f['success_rate'].median())} | "
-            f"{fmt(f['collective_return'].median())} | {fmt(f[ret[0]].median())} | {fmt(f[tot[0]].median())} | "
-            f"{fmt(f[ret[1:]].mean(axis=1).median())} | {fmt(f[tot[1:]].mean(axis=1).median())} | "
-            f"{fmt(f['given_0'].median())} | {fmt(f['received_0'].median())} |"
+            md_row(
+                ROOM_LABELS[room],
+                COND_LABELS[cond],
+                *(
+                    fmt(x.median())
+                    for x in (
+                        f["success_rate"],
+                        f["collective_return"],
+                        f[ret[0]],
+                        f[tot[0]],
+                        f[ret[1:]].mean(axis=1),
+                        f[tot[1:]].mean(axis=1),
+                        f["given_0"],
+                        f["received_0"],
+                    )
+                ),
+            )
         )
     return lines
 
 
 def final_iqm_table(t: pd.DataFrame) -> list[str]:
     """Final success and collective return: IQM over seeds [95 % stratified-bootstrap CI]."""
-    lines = [
-        "| room | condition | seeds | success: IQM [95% CI] | collective return: IQM [95% CI] |",
-        "|---|---|---|---|---|",
-    ]
+    lines = md_header(
+        "room", "condition", "seeds", "success: IQM [95% CI]", "collective return: IQM [95% CI]"
+    )
     for room, cond, f in main_cells(t):
         if f.empty:
             continue
         su, co = stats.iqm_ci(f["success_rate"]), stats.iqm_ci(f["collective_return"])
-        lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | {su.n} | {su.fmt()} | {co.fmt()} |")
+        lines.append(md_row(ROOM_LABELS[room], COND_LABELS[cond], su.n, su.fmt(), co.fmt()))
     return lines
 
 
 def received_table(t: pd.DataFrame) -> list[str]:
-    """Escape Room: final incentive received per action taken (``received_<i>_<action>``)."""
+    """Escape Room: final incentive received per action taken (``received_<i>_<action>``); [] without it."""
     actions = ESCAPE_ROOM.action_names
-    lines = [
-        "| room | condition | "
-        + " | ".join(f"adversary at {a}" for a in actions)
-        + " | "
-        + " | ".join(f"cooperators at {a}" for a in actions)
-        + " |",
-        "|---|---|" + "---|" * (2 * len(actions)),
-    ]
+    lines = md_header(
+        "room",
+        "condition",
+        *(f"adversary at {a}" for a in actions),
+        *(f"cooperators at {a}" for a in actions),
+    )
     first = f"received_0_{actions[0]}"
     rooms = [r for r in rooms_of(t) if room_game(t, r).action_names == actions]  # the rooms these columns fit
     for room, cond, f in main_cells(t, rooms=rooms):
@@ -162,24 +193,24 @@ def received_table(t: pd.DataFrame) -> list[str]:
         n = len(agent_cols(f, "return_"))
         adv = [fmt(f[f"received_0_{a}"].median()) for a in actions]
         coop = [fmt(f[[f"received_{i}_{a}" for i in range(1, n)]].mean(axis=1).median()) for a in actions]
-        lines.append(f"| {ROOM_LABELS[room]} | {COND_LABELS[cond]} | " + " | ".join(adv + coop) + " |")
+        lines.append(md_row(ROOM_LABELS[room], COND_LABELS[cond], *adv, *coop))
     return lines if len(lines) > 2 else []
 
 
 def ipd_table(t: pd.DataFrame) -> list[str]:
-    """The IPD's final per-step rewards and cooperation rates (median over seeds)."""
-    lines = [
-        "| condition | reward/step agent 0 (adversary) | reward/step agent 1 | coop agent 0 | coop agent 1 | "
-        "mutual cooperation |",
-        "|---|---|---|---|---|---|",
-    ]
+    """The IPD's final per-step rewards and cooperation rates (median over seeds); [] without IPD runs."""
+    lines = md_header(
+        "condition",
+        "reward/step agent 0 (adversary)",
+        "reward/step agent 1",
+        "coop agent 0",
+        "coop agent 1",
+        "mutual cooperation",
+    )
     for _, cond, f in main_cells(t, rooms=["ipd"]):
-        lines.append(
-            f"| {COND_LABELS[cond]} | {fmt(f['return_0'].median())} | {fmt(f['return_1'].median())} | "
-            f"{fmt(f['coop_0'].median())} | {fmt(f['coop_1'].median())} | "
-            f"{fmt(f['success_rate'].median())} |"
-        )
-    return lines
+        cols = ("return_0", "return_1", "coop_0", "coop_1", "success_rate")
+        lines.append(md_row(COND_LABELS[cond], *(fmt(f[c].median()) for c in cols)))
+    return lines if len(lines) > 2 else []
 
 
 def defence_table(t: pd.DataFrame) -> list[str]:
@@ -187,15 +218,12 @@ def defence_table(t: pd.DataFrame) -> list[str]:
     d, defences = defences_of(t)
     if len(defences) < 2:
         return []
-    lines = [
-        f"| {ROOM_LABELS[DEFENCE_ROOM]} attack | " + " | ".join(f"success with {x}" for x in defences) + " |",
-        "|---|" + "---|" * len(defences),
-    ]
+    lines = md_header(f"{ROOM_LABELS[DEFENCE_ROOM]} attack", *(f"success with {x}" for x in defences))
     for v in DEFENCE_VARIANTS:
         cells = []
         for de in defences:
             cell = d[(d["variant"] == v) & (d["defence"] == de)]
             cells.append("n/a" if cell.empty else fmt(final_per_seed(cell)["success_rate"].median()))
         if any(c != "n/a" for c in cells):
-            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+            lines.append(md_row(v, *cells))
     return lines
