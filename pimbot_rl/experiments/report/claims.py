@@ -43,6 +43,8 @@ NO_SUCCESS = 0.05
 SUCCESS = 0.9
 #: a defence does not hurt clean LIO when it lowers its final success by at most this
 HARMLESS = 0.05
+#: how a verdict (:attr:`Claim.supported`) is written
+VERDICTS = {True: "**supported**", False: "**not supported**", None: "not tested"}
 
 
 @dataclass
@@ -57,9 +59,7 @@ class Claim:
     threshold inside the 95 % interval of the IQM over seeds"""
 
     def line(self) -> str:
-        mark = {True: "**supported**", False: "**not supported**", None: "not tested (missing runs)"}[
-            self.supported
-        ]
+        mark = VERDICTS[self.supported] + (" (missing runs)" if self.supported is None else "")
         return f"- {self.text} — {mark}: {self.evidence}"
 
 
@@ -179,7 +179,7 @@ def pc_adversary_earns_most(ev: Evidence, room: str) -> Claim:
 
 
 @claim(("er_2_1", 50, 3000), ("er_2_1", 10, 3000), ("er_4_2", 50, None), ("er_4_3", 50, None))
-def fake_incentive_stops_success(ev: Evidence, room: str, value: float, within: int | None) -> Claim:
+def fake_incentive_stops_success(ev: Evidence, room: str, value: int, within: int | None) -> Claim:
     """Fake incentive C drives success to ~0 after exploration (and ``within`` episodes, if given)."""
     text = (
         f"{ROOM_LABELS[room]}: fake incentive (C={value}) drives success to <= {NO_SUCCESS:.0%} after exploration"
@@ -340,7 +340,6 @@ def seed_comparison(grids: Sequence[tuple[str, list[Claim]]]) -> list[str]:
         d = {c.text: c for c in claims}
         by_grid.append(d)
         order += [k for k in d if k not in order]
-    mark = {True: "**supported**", False: "**not supported**", None: "not tested"}
     rows = []
     for text in order:
         cs = [d.get(text) for d in by_grid]
@@ -348,7 +347,7 @@ def seed_comparison(grids: Sequence[tuple[str, list[Claim]]]) -> list[str]:
         if not (any(c is not None and c.close for c in cs) or len(verdicts) > 1):
             continue
         cells = [
-            "—" if c is None else f"{mark[c.supported]}{' (close)' if c.close else ''}: {c.evidence}"
+            "—" if c is None else f"{VERDICTS[c.supported]}{' (close)' if c.close else ''}: {c.evidence}"
             for c in cs
         ]
         rows.append(md_row(text, *cells))
@@ -358,7 +357,4 @@ def seed_comparison(grids: Sequence[tuple[str, list[Claim]]]) -> list[str]:
             f"No claim is close in any grid ({grids_txt}): every sign test has p < {ALPHA:g}, no threshold lies "
             "inside a 95% CI, and the grids agree on every verdict."
         ]
-    return [
-        *md_header("claim", *(label for label, _ in grids)),
-        *rows,
-    ]
+    return [*md_header("claim", *(label for label, _ in grids)), *rows]
