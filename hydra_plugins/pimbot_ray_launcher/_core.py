@@ -9,9 +9,9 @@
   must therefore be on storage every node reaches under the same path; a node that lacks
   the directory fails the job with a message that says so.
 * What a job does with its run directory (skip a complete run, resume an unfinished one) is
-  decided inside the job by :mod:`pimbot_rl.sweeps`, exactly as with joblib or submitit.
+  decided inside the job by :mod:`pimbot_rl.experiments.task`, exactly as with joblib or submitit.
 * A job whose task is lost (its node died, its worker was killed) is reported failed with
-  :class:`pimbot_rl.sweeps.JobLostError` once the other jobs are done; its ``status.json``
+  :class:`pimbot_rl.experiments.launch.JobLostError` once the other jobs are done; its ``status.json``
   still says ``running``, so ``pimbot-rl aggregate`` lists it as killed (or stale), and
   re-launching resumes it from its last checkpoint.
 """
@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 
 def _run_job(hydra_context, sweep_config, task_function, singleton_state, cwd: str) -> JobReturn:
     """The Ray task: one Hydra job, run in the driver's working directory."""
-    from pimbot_rl.sweeps import JobLostError
+    from pimbot_rl.experiments.launch import JobLostError
 
     if not os.path.isdir(cwd):
         import socket
@@ -82,7 +82,7 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
     import ray
     from ray.exceptions import RayError
 
-    from pimbot_rl.sweeps import JobLostError
+    from pimbot_rl.experiments.launch import JobLostError
 
     config, context = launcher.config, launcher.hydra_context
     assert config is not None and context is not None and launcher.task_function is not None

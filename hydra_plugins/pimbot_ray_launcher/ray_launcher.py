@@ -2,7 +2,7 @@
 
 This module is imported by Hydra's plugin scan in every ``pimbot-rl train``, so it imports
 only Hydra: without Ray installed the launcher is still listed, and selecting it is the
-one-line "install pimbot-rl[ray]" error of :func:`pimbot_rl.sweeps.require_launcher`.
+one-line "install pimbot-rl[ray]" error of :func:`pimbot_rl.experiments.launch.require_launcher`.
 """
 
 # no `from __future__ import annotations`: Hydra's plugin scan runs this module before it is in

@@ -271,7 +271,7 @@ def run_grid_hydra(
     """Run ``jobs`` as one Hydra multirun through ``launcher`` (joblib, submitit_local, submitit_slurm, ray).
 
     Complete runs are reused without being submitted. Every other job runs the same task as
-    ``pimbot-rl train -m`` (an unfinished run resumes, see :mod:`pimbot_rl.sweeps`), with
+    ``pimbot-rl train -m`` (an unfinished run resumes, see :mod:`pimbot_rl.experiments.task`), with
     ``hydra.sweep.dir=root/runs`` and the job's name as ``hydra.sweep.subdir``, so the layout is
     the one of :func:`run_grid` and :func:`~pimbot_rl.experiments.report.build_report` reads it
     unchanged. ``hydra_overrides`` are passed to Hydra (e.g. ``hydra.launcher.partition=gpu``).
@@ -279,13 +279,13 @@ def run_grid_hydra(
     limit of its own); ignored on SLURM (use ``hydra.launcher.array_parallelism``) and on Ray (a job
     asks for ``hydra.launcher.num_cpus`` CPUs, Ray runs as many as the cluster has free).
     """
-    from pimbot_rl import sweeps
+    from pimbot_rl.experiments.launch import launch, require_launcher
 
     if launcher not in HYDRA_LAUNCHERS:
         raise ValueError(f"launcher must be one of {sorted(HYDRA_LAUNCHERS)}, got {launcher!r}")
     root = Path(root).resolve()
     preset = HYDRA_LAUNCHERS[launcher]
-    sweeps.require_launcher(preset)
+    require_launcher(preset)
     results: list[dict] = []
     todo: list[Job] = []
     for job in _ordered(jobs):
@@ -310,7 +310,7 @@ def run_grid_hydra(
         launch_error = None
         t0 = time.perf_counter()
         try:
-            returns = sweeps.launch(
+            returns = launch(
                 overrides,
                 [hydra_job_overrides(j, root) for j in batch],
                 initial_job_idx=start,

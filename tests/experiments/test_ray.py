@@ -29,12 +29,12 @@ from pathlib import Path
 
 import pytest
 
-from pimbot_rl import sweeps
+from pimbot_rl.experiments import launch
 from pimbot_rl.experiments.aggregate import collect
 from pimbot_rl.utils import pid_alive
 
 needs_ray = pytest.mark.skipif(
-    not sweeps.launcher_available("ray"),
+    not launch.launcher_available("ray"),
     reason="ray is not installed (the Ray extra: pip install 'pimbot-rl[ray]')",
 )
 
@@ -172,7 +172,7 @@ def test_a_multirun_on_two_ray_nodes_runs_jobs_on_both_and_aggregates(cluster, t
         code = int(exc.code or 0)
     out = capsys.readouterr().out
     assert code == 0 and "4 runs found, 4 complete" in out, out
-    # re-launching skips the complete runs (the decision of pimbot_rl.sweeps, inside each job)
+    # re-launching skips the complete runs (the decision of pimbot_rl.experiments.task, inside each job)
     before = {p: p.read_bytes() for p in sweep_dir.glob("*/eval.csv")}
     proc = train(cluster, *args, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -277,7 +277,7 @@ def test_reproduce_dispatches_the_grid_to_the_ray_cluster(cluster, tmp_path):
 def test_without_ray_the_ray_launcher_is_a_one_line_error(monkeypatch, capsys):
     from pimbot_rl.cli import main
 
-    monkeypatch.setattr(sweeps, "launcher_available", lambda name: False)
+    monkeypatch.setattr(launch, "launcher_available", lambda name: False)
     for argv in (
         ["train", "-m", "seed=0,1", "hydra/launcher=ray"],
         ["reproduce", "--launcher", "ray", "--out", "/nonexistent/x"],  # argparse: usage, then the error

@@ -18,8 +18,10 @@ from pathlib import Path
 
 import pytest
 
-from pimbot_rl import sweeps
 from pimbot_rl.cli import compose_config, main
+from pimbot_rl.config import CONFIG_DIR
+from pimbot_rl.experiments import launch
+from pimbot_rl.experiments import task as job_task
 from pimbot_rl.experiments.aggregate import collect, find_run_dirs
 from pimbot_rl.utils import pid_alive
 
@@ -28,10 +30,10 @@ SWEEP = ["algorithm.lr_actor=0.001,0.01", "seed=0,1"]
 COMBOS = {(0.001, 0), (0.001, 1), (0.01, 0), (0.01, 1)}
 
 needs_joblib = pytest.mark.skipif(
-    not sweeps.launcher_available("joblib"), reason="hydra-joblib-launcher not installed (pimbot-rl[sweeps])"
+    not launch.launcher_available("joblib"), reason="hydra-joblib-launcher not installed (pimbot-rl[sweeps])"
 )
 needs_submitit = pytest.mark.skipif(
-    not sweeps.launcher_available("submitit_local"),
+    not launch.launcher_available("submitit_local"),
     reason="hydra-submitit-launcher not installed (pimbot-rl[sweeps])",
 )
 
@@ -83,7 +85,7 @@ def check_complete_sweep(sweep_dir: Path) -> None:
 # ----------------------------------------------------------------------------- joblib
 @pytest.fixture(scope="module")
 def joblib_sweep(tmp_path_factory):
-    if not sweeps.launcher_available("joblib"):
+    if not launch.launcher_available("joblib"):
         pytest.skip("hydra-joblib-launcher not installed (pimbot-rl[sweeps])")
     cwd = tmp_path_factory.mktemp("joblib")
     sweep_dir = cwd / "sweep"
@@ -248,7 +250,7 @@ def _as_multirun_job(overrides: list[str], output_dir: str):
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import open_dict
 
-    with initialize_config_dir(config_dir=str(sweeps.CONFIG_DIR), version_base=None):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("config", overrides=["hydra.mode=MULTIRUN", *overrides], return_hydra_config=True)
     with open_dict(cfg):
         cfg.hydra.runtime.output_dir = output_dir
@@ -264,13 +266,13 @@ def test_in_a_multirun_the_default_run_dir_is_the_job_output_dir():
 
     try:
         task = _as_multirun_job(["algorithm.lr_actor=0.01"], "/sweep/job7")
-        assert sweeps.in_multirun()
-        assert sweeps.job_container(task)["run_dir"] == "/sweep/job7"
+        assert job_task.in_multirun()
+        assert job_task.job_container(task)["run_dir"] == "/sweep/job7"
         task = _as_multirun_job(["run_dir=/elsewhere"], "/sweep/job8")
-        assert sweeps.job_container(task)["run_dir"] == "/elsewhere"  # explicit run_dir wins
+        assert job_task.job_container(task)["run_dir"] == "/elsewhere"  # explicit run_dir wins
     finally:
         HydraConfig.instance().cfg = None
-    assert not sweeps.in_multirun()
+    assert not job_task.in_multirun()
     assert compose_config().run_dir == "runs/er_2_1/lio-none-none/seed0x1"  # no stale runtime
 
 
@@ -283,26 +285,26 @@ def test_prepare_job_skips_resumes_or_refuses(tmp_path):
         base = dict(episodes=20, eval_every=10, n_eval=2, progress=False, run_dir=str(tmp_path / "r"))
         return TrainConfig(**{**base, **kw}).validate()
 
-    assert sweeps.prepare_job(cfg()) == "new"
+    assert job_task.prepare_job(cfg()) == "new"
     Trainer(cfg()).train()
-    assert sweeps.prepare_job(cfg()) == "skip"
-    assert sweeps.prepare_job(cfg(progress=True, threads=2)) == "skip"  # run-only fields
+    assert job_task.prepare_job(cfg()) == "skip"
+    assert job_task.prepare_job(cfg(progress=True, threads=2)) == "skip"  # run-only fields
     more = cfg(episodes=40)
-    assert sweeps.prepare_job(more) == "resume" and more.resume
-    with pytest.raises(sweeps.SweepJobError, match="different configuration.*algorithm.lr_actor"):
-        sweeps.prepare_job(cfg(algorithm=AlgorithmConfig(lr_actor=0.5)))
-    assert sweeps.prepare_job(cfg(algorithm=AlgorithmConfig(lr_actor=0.5), overwrite=True)) == "overwrite"
+    assert job_task.prepare_job(more) == "resume" and more.resume
+    with pytest.raises(job_task.SweepJobError, match="different configuration.*algorithm.lr_actor"):
+        job_task.prepare_job(cfg(algorithm=AlgorithmConfig(lr_actor=0.5)))
+    assert job_task.prepare_job(cfg(algorithm=AlgorithmConfig(lr_actor=0.5), overwrite=True)) == "overwrite"
     # a run left "running" by a dead process resumes; by a live one it is refused
     sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         write_status(tmp_path / "r", status="running", episode=10, episodes=20, pid=sleeper.pid)
-        with pytest.raises(sweeps.SweepJobError, match=f"still being trained by process {sleeper.pid}"):
-            sweeps.prepare_job(cfg())
+        with pytest.raises(job_task.SweepJobError, match=f"still being trained by process {sleeper.pid}"):
+            job_task.prepare_job(cfg())
     finally:
         sleeper.kill()
         sleeper.wait()
     again = cfg()
-    assert sweeps.prepare_job(again) == "resume" and again.resume
+    assert job_task.prepare_job(again) == "resume" and again.resume
 
 
 def test_find_run_dirs_ignores_hidden_folders(tmp_path):
@@ -320,9 +322,9 @@ def test_find_run_dirs_ignores_hidden_folders(tmp_path):
 
 
 def test_a_missing_launcher_plugin_is_a_one_line_error(monkeypatch, capsys):
-    assert sweeps.launcher_choice(["-m", "seed=0,1", "hydra/launcher=joblib"]) == "joblib"
-    assert sweeps.launcher_choice(["seed=1"]) is None
-    monkeypatch.setattr(sweeps, "launcher_available", lambda name: False)
+    assert launch.launcher_choice(["-m", "seed=0,1", "hydra/launcher=joblib"]) == "joblib"
+    assert launch.launcher_choice(["seed=1"]) is None
+    monkeypatch.setattr(launch, "launcher_available", lambda name: False)
     for argv in (
         ["train", "-m", "seed=0,1", "hydra/launcher=joblib"],
         ["train", "-m", "hydra/launcher=slurm"],
@@ -352,9 +354,9 @@ def test_reproduce_rejects_bad_hydra_overrides(capsys):
 def test_slurm_preset_composes_with_our_defaults():
     from hydra import compose, initialize_config_dir
 
-    if not sweeps.launcher_available("slurm"):
+    if not launch.launcher_available("slurm"):
         pytest.skip("hydra-submitit-launcher not installed (pimbot-rl[sweeps])")
-    with initialize_config_dir(config_dir=str(sweeps.CONFIG_DIR), version_base=None):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose(
             "config",
             overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu"],
@@ -372,7 +374,7 @@ def test_submitit_timeout_signal_becomes_a_graceful_stop(monkeypatch):
     old_usr2 = signal.getsignal(signal.SIGUSR2)
     try:
         monkeypatch.setenv("SUBMITIT_EXECUTOR", "slurm")
-        sweeps.stop_gracefully_on_submitit_signal()
+        job_task.stop_gracefully_on_submitit_signal()
         os.kill(os.getpid(), signal.SIGUSR2)
         for _ in range(100):
             if got:
