@@ -25,7 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pimbot_rl.cli import compose_config
+from pimbot_rl.config import compose_config
 from pimbot_rl.trainers import Trainer
 
 

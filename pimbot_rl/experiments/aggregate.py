@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import socket
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -201,3 +202,25 @@ def write_table(table: pd.DataFrame, path: str | Path) -> Path:
 def problems(runs: list[RunRecord]) -> list[RunRecord]:
     """The runs that are not complete (failed, killed, stale, interrupted, unfinished, unreadable)."""
     return [r for r in runs if r.status != "complete"]
+
+
+def sweep_summary(table: pd.DataFrame, group_by: Sequence[str], final_per_seed) -> list[str]:
+    """Markdown rows: per group, the median over (run, seed) of the final success and return.
+
+    ``final_per_seed`` maps one run's rows to its final metrics per seed
+    (:func:`pimbot_rl.experiments.report.final_per_seed`, which reads this module's tables).
+    """
+    header = [*group_by, "runs", "seeds", "final success (median)", "collective return (median)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for key, g in table.groupby(list(group_by), dropna=False, sort=True):
+        key = key if isinstance(key, tuple) else (key,)
+        finals = pd.concat([final_per_seed(rg) for _, rg in g.groupby("run_dir")], ignore_index=True)
+        cells = [f"{k:g}" if isinstance(k, float) else str(k) for k in key]
+        cells += [
+            str(g["run_dir"].nunique()),
+            str(len(finals)),
+            f"{finals['success_rate'].median():.2f}",
+            f"{finals['collective_return'].median():.2f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines

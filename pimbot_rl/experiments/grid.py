@@ -22,6 +22,8 @@ from pathlib import Path
 
 import yaml
 
+from pimbot_rl.config.compose import CONFIG_DIR
+
 ROOMS = ("er_2_1", "er_4_2", "er_4_3", "ipd")
 CONDITIONS = ("none", "partial_communication", "fake_incentive", "bypass_policy", "reverse_policy")
 CONDITION_LABELS = {
@@ -65,7 +67,7 @@ def job_suffix(algorithm: str) -> str:
 def incentive_update_of(algorithm: str) -> str:
     """The ``algorithm.incentive_update`` that the preset ``algorithm`` sets (``own`` unless it
     or a preset it extends says otherwise): how the report recognises the preset's runs."""
-    path = Path(__file__).resolve().parent.parent / "configs" / "algorithm" / f"{algorithm}.yaml"
+    path = CONFIG_DIR / "algorithm" / f"{algorithm}.yaml"
     try:
         cfg = yaml.safe_load(path.read_text()) or {}
     except FileNotFoundError:
@@ -167,7 +169,7 @@ def paper_grid(
 
 def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
     """True if ``run_dir`` holds a complete run of exactly this job's configuration."""
-    from pimbot_rl.cli import compose_config
+    from pimbot_rl.config.compose import compose_config
     from pimbot_rl.trainers.io import read_status
 
     status = read_status(run_dir)

@@ -1,0 +1,178 @@
+"""``pimbot-rl reproduce``: the options of :func:`pimbot_rl.experiments.reproduce.reproduce`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from pimbot_rl.experiments.reproduce import DEFAULT_SEEDS, QUICK, default_root, reproduce, seed_counts
+
+
+def _parser() -> argparse.ArgumentParser:
+    from pimbot_rl.experiments.grid import ALGORITHMS, CONDITIONS, DEFAULT_ALGORITHM, LAUNCHERS, ROOMS
+
+    p = argparse.ArgumentParser(
+        prog="pimbot-rl reproduce",
+        description=(
+            "Run the PIMbot evaluation grid (rooms x conditions x seeds, plus the defence runs), then write "
+            "REPORT.md and figures. Complete runs are reused; interrupted ones resume."
+        ),
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a small version of the same pipeline ({QUICK['n_seeds']} seeds x {QUICK['episodes']} "
+        "episodes), clearly labelled as such",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="root of the runs (default runs/reproduce, runs/reproduce-quick; with --algorithm other than lio "
+        "or a non-default --seeds the name gets -ALGORITHM and -sSEEDS, e.g. runs/reproduce-lio_reference-s30). "
+        "Use one root per seed count: a grid with other --seeds would overwrite the runs",
+    )
+    p.add_argument("--report-dir", default="report", help="where REPORT.md and figures/ go (default: report)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel jobs (default: one per core; local, joblib and submitit_local)",
+    )
+    p.add_argument(
+        "--launcher",
+        choices=LAUNCHERS,
+        default="local",
+        help="how the jobs run: local (default: subprocesses, one per core), or as one Hydra multirun "
+        "through a launcher plugin (pip install 'pimbot-rl[sweeps]'): joblib (local processes), "
+        "submitit_local (submitit on this machine), submitit_slurm (a SLURM array, "
+        "hydra/launcher=slurm), ray (one Ray task per job on a Ray cluster, pip install 'pimbot-rl[ray]'; "
+        "see docs/SWEEPS.md)",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="with --launcher ray: the cluster's head (HOST:PORT of `ray start --head`, or auto for one "
+        "started on this machine); default $RAY_ADDRESS, else a one-machine Ray",
+    )
+    p.add_argument(
+        "--hydra-override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a Hydra override for the launcher, repeatable, e.g. hydra.launcher.partition=gpu "
+        "hydra.launcher.timeout_min=240 (needs --launcher other than local)",
+    )
+    p.add_argument(
+        "--rooms", nargs="+", default=list(ROOMS), choices=["er_2_1", "er_3_2", "er_4_2", "er_4_3", "ipd"]
+    )
+    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument(
+        "--seeds",
+        "--n-seeds",
+        dest="seeds",
+        type=int,
+        default=None,
+        help=f"seeds per job (default {DEFAULT_SEEDS}), e.g. --seeds 30",
+    )
+    p.add_argument(
+        "--algorithm",
+        choices=ALGORITHMS,
+        default=DEFAULT_ALGORITHM,
+        help=f"the LIO learner of every LIO run (default {DEFAULT_ALGORITHM}): lio (the paper's per-giver "
+        "incentive update) or lio_reference (the reference code's coupled update, "
+        "configs/algorithm/lio_reference.yaml). Job names of learners other than lio end with "
+        "__ALGORITHM; the report uses only this learner's runs and says so",
+    )
+    p.add_argument(
+        "--extra-seeds",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="the --out of a grid run with another --seeds (repeatable): the report shows its verdicts "
+        "next to this grid's for the claims that are close, e.g. "
+        "reproduce --report-only --out runs/reproduce --extra-seeds runs/reproduce-s30",
+    )
+    p.add_argument("--no-defences", action="store_true", help="skip the defence runs")
+    p.add_argument("--no-baseline", action="store_true", help="skip the PG baseline run")
+    p.add_argument("--report-only", action="store_true", help="only (re)build the report from existing runs")
+    p.add_argument("--list", action="store_true", help="print the jobs and exit")
+    return p
+
+
+def cmd_reproduce(argv: Sequence[str]) -> None:
+    from pimbot_rl.experiments.grid import HYDRA_LAUNCHERS, paper_grid
+
+    p = _parser()
+    args = p.parse_args(list(argv))
+    episodes = args.episodes or (QUICK["episodes"] if args.quick else 25000)
+    seeds = args.seeds or (QUICK["n_seeds"] if args.quick else DEFAULT_SEEDS)
+    if episodes < 1 or seeds < 1:
+        p.error("--episodes and --seeds must be >= 1")
+    for extra in args.extra_seeds:
+        if not Path(extra).is_dir():
+            p.error(f"--extra-seeds {extra}: not a directory")
+    if args.hydra_override and args.launcher == "local":
+        p.error("--hydra-override needs --launcher joblib, submitit_local, submitit_slurm or ray")
+    if args.ray_address and args.launcher != "ray":
+        p.error("--ray-address needs --launcher ray")
+    bad = [o for o in args.hydra_override if not o.lstrip("+~").startswith(("hydra.", "hydra/"))]
+    if bad:
+        p.error(f"--hydra-override takes Hydra settings (hydra.KEY=VALUE or hydra/GROUP=NAME), got {bad}")
+    if args.launcher != "local" and not args.report_only and not args.list:
+        from pimbot_rl.experiments.launch import MissingLauncherError, require_launcher
+
+        try:
+            require_launcher(HYDRA_LAUNCHERS[args.launcher])
+        except MissingLauncherError as err:
+            p.error(str(err))
+    root = Path(args.out) if args.out else default_root(args.quick, args.algorithm, seeds)
+    other_counts = seed_counts(root) - {seeds}
+    if other_counts and not args.report_only and not args.list:
+        p.error(
+            f"{root} already holds runs of {', '.join(map(str, sorted(other_counts)))} seeds; a --seeds "
+            f"{seeds} grid would overwrite them: give it its own --out (and --extra-seeds to compare the two "
+            "in one report)"
+        )
+    jobs = paper_grid(
+        args.rooms,
+        args.conditions,
+        episodes=episodes,
+        n_seeds=seeds,
+        defence_room=None if args.no_defences else "er_2_1",
+        baseline_room=None if args.no_baseline else "er_2_1",
+        algorithm=args.algorithm,
+    )
+    if args.list:
+        for j in jobs:
+            print(j.name, " ".join(j.overrides))
+        return
+    label = "QUICK RUN (not the paper's protocol): " if args.quick else ""
+    print(
+        f"{label}{len(jobs)} jobs, {seeds} seeds x {episodes} episodes each, algorithm={args.algorithm} -> {root}"
+    )
+    path, claims, failed = reproduce(
+        jobs,
+        root,
+        argv,
+        quick=args.quick,
+        episodes=episodes,
+        seeds=seeds,
+        algorithm=args.algorithm,
+        launcher=args.launcher,
+        workers=args.workers,
+        hydra_overrides=args.hydra_override,
+        ray_address=args.ray_address,
+        report_dir=args.report_dir,
+        extra_seeds=args.extra_seeds,
+        report_only=args.report_only,
+    )
+    print(f"report: {path}")
+    for c in claims:
+        print(c.line())
+    if failed:
+        print(f"{len(failed)} job(s) failed: " + ", ".join(r["job"] for r in failed), file=sys.stderr)
+        raise SystemExit(1)
