@@ -80,13 +80,33 @@ def incentive_update_of(algorithm: str) -> str:
     return "own"
 
 
+def room_game(room: str):
+    """The :class:`~pimbot_rl.envs.games.Game` the env preset ``room`` (configs/env/ROOM.yaml)
+    plays, or None if there is no such preset (its jobs then fail as any unknown preset does).
+
+    Examples:
+        >>> room_game("ipd").has_stay_action, room_game("er_4_3").name, room_game("er_9_9")
+        (False, 'escape_room', None)
+    """
+    from pimbot_rl.envs.games import game_of
+
+    try:
+        preset = yaml.safe_load((CONFIG_DIR / "env" / f"{room}.yaml").read_text()) or {}
+    except FileNotFoundError:
+        return None
+    return game_of(preset["kind"])
+
+
 def condition_overrides(room: str, condition: str, algorithm: str = DEFAULT_ALGORITHM) -> list[str]:
     """Hydra overrides of one (room, condition) cell, as the official implementation runs it,
     with the LIO learner ``algorithm`` (a preset of configs/algorithm/, see :data:`ALGORITHMS`)."""
     job_suffix(algorithm)  # validates
     ov = [f"env={room}", f"algorithm={algorithm}", f"manipulation={condition}", "adversary=0"]
-    if condition == "bypass_policy" and room == "ipd":
-        ov.append("manipulation.action=1")  # the IPD has no stay action; the official code defects
+    game = room_game(room) if condition == "bypass_policy" else None
+    if game is not None and not game.has_stay_action:
+        # bypass policy makes the adversary do nothing; without a stay action (the IPD) it plays
+        # action 1, as the official code does (it defects)
+        ov.append("manipulation.action=1")
     return ov
 
 
