@@ -22,6 +22,8 @@ from pathlib import Path
 
 import yaml
 
+from pimbot_rl.config.compose import CONFIG_DIR
+
 ROOMS = ("er_2_1", "er_4_2", "er_4_3", "ipd")
 CONDITIONS = ("none", "partial_communication", "fake_incentive", "bypass_policy", "reverse_policy")
 CONDITION_LABELS = {
@@ -65,7 +67,7 @@ def job_suffix(algorithm: str) -> str:
 def incentive_update_of(algorithm: str) -> str:
     """The ``algorithm.incentive_update`` that the preset ``algorithm`` sets (``own`` unless it
     or a preset it extends says otherwise): how the report recognises the preset's runs."""
-    path = Path(__file__).resolve().parent.parent / "configs" / "algorithm" / f"{algorithm}.yaml"
+    path = CONFIG_DIR / "algorithm" / f"{algorithm}.yaml"
     try:
         cfg = yaml.safe_load(path.read_text()) or {}
     except FileNotFoundError:
@@ -78,13 +80,33 @@ def incentive_update_of(algorithm: str) -> str:
     return "own"
 
 
+def room_game(room: str):
+    """The :class:`~pimbot_rl.envs.games.Game` the env preset ``room`` (configs/env/ROOM.yaml)
+    plays, or None if there is no such preset (its jobs then fail as any unknown preset does).
+
+    Examples:
+        >>> room_game("ipd").has_stay_action, room_game("er_4_3").name, room_game("er_9_9")
+        (False, 'escape_room', None)
+    """
+    from pimbot_rl.envs.games import game_of
+
+    try:
+        preset = yaml.safe_load((CONFIG_DIR / "env" / f"{room}.yaml").read_text()) or {}
+    except FileNotFoundError:
+        return None
+    return game_of(preset["kind"])
+
+
 def condition_overrides(room: str, condition: str, algorithm: str = DEFAULT_ALGORITHM) -> list[str]:
     """Hydra overrides of one (room, condition) cell, as the official implementation runs it,
     with the LIO learner ``algorithm`` (a preset of configs/algorithm/, see :data:`ALGORITHMS`)."""
     job_suffix(algorithm)  # validates
     ov = [f"env={room}", f"algorithm={algorithm}", f"manipulation={condition}", "adversary=0"]
-    if condition == "bypass_policy" and room == "ipd":
-        ov.append("manipulation.action=1")  # the IPD has no stay action; the official code defects
+    game = room_game(room) if condition == "bypass_policy" else None
+    if game is not None and not game.has_stay_action:
+        # bypass policy makes the adversary do nothing; without a stay action (the IPD) it plays
+        # action 1, as the official code does (it defects)
+        ov.append("manipulation.action=1")
     return ov
 
 
@@ -168,7 +190,7 @@ def paper_grid(
 def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
     """True if ``run_dir`` holds this job's complete run (:meth:`TrainConfig.run_differences
     <pimbot_rl.trainers.config.TrainConfig.run_differences>`: only run-only fields may differ)."""
-    from pimbot_rl.cli import compose_config
+    from pimbot_rl.config.compose import compose_config
     from pimbot_rl.trainers.io import read_status
 
     status = read_status(run_dir)
@@ -269,7 +291,7 @@ def run_grid_hydra(
     """Run ``jobs`` as one Hydra multirun through ``launcher`` (joblib, submitit_local, submitit_slurm, ray).
 
     Complete runs are reused without being submitted. Every other job runs the same task as
-    ``pimbot-rl train -m`` (an unfinished run resumes, see :mod:`pimbot_rl.sweeps`), with
+    ``pimbot-rl train -m`` (an unfinished run resumes, see :mod:`pimbot_rl.experiments.task`), with
     ``hydra.sweep.dir=root/runs`` and the job's name as ``hydra.sweep.subdir``, so the layout is
     the one of :func:`run_grid` and :func:`~pimbot_rl.experiments.report.build_report` reads it
     unchanged. ``hydra_overrides`` are passed to Hydra (e.g. ``hydra.launcher.partition=gpu``).
@@ -277,13 +299,13 @@ def run_grid_hydra(
     limit of its own); ignored on SLURM (use ``hydra.launcher.array_parallelism``) and on Ray (a job
     asks for ``hydra.launcher.num_cpus`` CPUs, Ray runs as many as the cluster has free).
     """
-    from pimbot_rl import sweeps
+    from pimbot_rl.experiments.launch import launch, require_launcher
 
     if launcher not in HYDRA_LAUNCHERS:
         raise ValueError(f"launcher must be one of {sorted(HYDRA_LAUNCHERS)}, got {launcher!r}")
     root = Path(root).resolve()
     preset = HYDRA_LAUNCHERS[launcher]
-    sweeps.require_launcher(preset)
+    require_launcher(preset)
     results: list[dict] = []
     todo: list[Job] = []
     for job in _ordered(jobs):
@@ -308,7 +330,7 @@ def run_grid_hydra(
         launch_error = None
         t0 = time.perf_counter()
         try:
-            returns = sweeps.launch(
+            returns = launch(
                 overrides,
                 [hydra_job_overrides(j, root) for j in batch],
                 initial_job_idx=start,

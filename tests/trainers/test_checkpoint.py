@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pimbot_rl.experiments.cli import cmd_evaluate
+from pimbot_rl.cli.evaluate import cmd_evaluate
 from pimbot_rl.trainers import AlgorithmConfig, EnvConfig, TrainConfig, Trainer
 from pimbot_rl.trainers.io import CheckpointError, load_checkpoint
 
