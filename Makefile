@@ -25,6 +25,7 @@ run: $(STAMP)
 	WANDB_MODE=offline $(BIN)/pimbot-rl reproduce --quick
 
 test: $(STAMP)
+	$(BIN)/lint-imports --no-cache
 	WANDB_MODE=offline $(BIN)/python -m pytest -q -n 2 --durations=15 tests pimbot_rl --doctest-modules
 
 lint: $(STAMP)

@@ -907,8 +907,8 @@ def trainer_lockstep(args, case_name: str, d: dict, algorithm: dict, reset: bool
     """``Trainer.iteration`` itself, its two rollouts replaced by the reference's τ and τ̂."""
     import tempfile
 
+    from pimbot_rl.config.schema import AlgorithmConfig, EnvConfig, TrainConfig
     from pimbot_rl.trainers import Trainer
-    from pimbot_rl.trainers.config import AlgorithmConfig, EnvConfig, TrainConfig
 
     case = CASES[case_name]
     cfg = TrainConfig(
@@ -973,8 +973,8 @@ def trainer_vector_lockstep(args, dumps: list[dict], algorithm: dict, n: int = 2
     """``Trainer.iteration`` with S vectorised seeds, seed s replaying reference run s."""
     import tempfile
 
+    from pimbot_rl.config.schema import AlgorithmConfig, EnvConfig, TrainConfig
     from pimbot_rl.trainers import Trainer
-    from pimbot_rl.trainers.config import AlgorithmConfig, EnvConfig, TrainConfig
 
     S = len(dumps)
     cfg = TrainConfig(
@@ -1048,8 +1048,8 @@ def check_e2e(args, report):
 
     import pandas as pd
 
+    from pimbot_rl.config.schema import AlgorithmConfig, EnvConfig, TrainConfig
     from pimbot_rl.trainers import Trainer
-    from pimbot_rl.trainers.config import AlgorithmConfig, EnvConfig, TrainConfig
 
     print(
         f"== end to end: our Trainer from the reference's init, {args.e2e_seeds} sampling seeds, "
@@ -1102,8 +1102,8 @@ def _train_from(case: dict, inits: list[dict] | None, seeds: list[int], episodes
 
     import pandas as pd
 
+    from pimbot_rl.config.schema import AlgorithmConfig, EnvConfig, TrainConfig
     from pimbot_rl.trainers import Trainer
-    from pimbot_rl.trainers.config import AlgorithmConfig, EnvConfig, TrainConfig
 
     cfg = TrainConfig(
         env=EnvConfig(name=f"er_{case['n']}_{case['m']}", n_agents=case["n"], min_at_lever=case["m"]),

@@ -39,7 +39,7 @@ from pimbot_rl.experiments.task import (
 def __getattr__(name: str):
     # RUN_ONLY_KEYS lives in the config module (which imports torch): looked up on first use
     if name == "RUN_ONLY_KEYS":
-        from pimbot_rl.trainers.config import RUN_ONLY_FIELDS
+        from pimbot_rl.config.schema import RUN_ONLY_FIELDS
 
         return RUN_ONLY_FIELDS
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

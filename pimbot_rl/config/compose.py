@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from pimbot_rl.trainers.config import TrainConfig
+    from pimbot_rl.config.schema import TrainConfig
 
 #: the packaged presets: ``config.yaml`` (the defaults list) and the groups env/, algorithm/, ...
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -28,7 +28,7 @@ def compose_config(overrides: Sequence[str] = ()) -> TrainConfig:
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from pimbot_rl.trainers.config import TrainConfig
+    from pimbot_rl.config.schema import TrainConfig
 
     with COMPOSE_LOCK, initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose(config_name="config", overrides=list(overrides))

@@ -55,7 +55,7 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        # the run-only fields (pimbot_rl.trainers.config.RUN_ONLY_FIELDS: they do not change the
+        # the run-only fields (pimbot_rl.config.schema.RUN_ONLY_FIELDS: they do not change the
         # run) stay out of the directory names, and so does device, so that the directories do not
         # depend on the machine (a run on another device is still another run: it is not reused)
         exclude_keys: [run_dir, resume, overwrite, progress, threads, logger, device]

@@ -189,14 +189,14 @@ def paper_grid(
 
 def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
     """True if ``run_dir`` holds this job's complete run (:meth:`TrainConfig.run_differences
-    <pimbot_rl.trainers.config.TrainConfig.run_differences>`: only run-only fields may differ)."""
+    <pimbot_rl.config.schema.TrainConfig.run_differences>`: only run-only fields may differ)."""
     from pimbot_rl.config.compose import compose_config
     from pimbot_rl.trainers.io import read_status
 
     status = read_status(run_dir)
     if not status or status.get("status") != "complete":
         return False
-    from pimbot_rl.trainers.config import TrainConfig
+    from pimbot_rl.config.schema import TrainConfig
 
     try:
         # through the dataclasses: a run saved before a field existed holds that field's default

@@ -162,7 +162,7 @@ def __getattr__(name: str) -> Any:
     # RUN_ONLY_KEYS: the run-only fields, declared once in the config module; looked up on
     # first use, since that module imports torch and this one must not
     if name == "RUN_ONLY_KEYS":
-        from pimbot_rl.trainers.config import RUN_ONLY_FIELDS
+        from pimbot_rl.config.schema import RUN_ONLY_FIELDS
 
         return RUN_ONLY_FIELDS
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -170,8 +170,8 @@ def __getattr__(name: str) -> Any:
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
     """Flattened fields that differ between two run configs (dicts, as written), ignoring the
-    run-only fields (:data:`pimbot_rl.trainers.config.RUN_ONLY_FIELDS`)."""
-    from pimbot_rl.trainers.config import config_differences
+    run-only fields (:data:`pimbot_rl.config.schema.RUN_ONLY_FIELDS`)."""
+    from pimbot_rl.config.schema import config_differences
 
     return config_differences(saved, wanted)
 
@@ -219,7 +219,7 @@ def _alive_owner(status: dict[str, Any] | None) -> str | None:
 
 def _learning_differences(saved: dict[str, Any], cfg) -> list[str] | None:
     """Fields that make ``saved`` a different learning problem than ``cfg`` (None: unreadable)."""
-    from pimbot_rl.trainers.config import ConfigError, TrainConfig
+    from pimbot_rl.config.schema import ConfigError, TrainConfig
 
     try:
         old = TrainConfig.from_dict(saved)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from pimbot_rl.config.schema import AlgorithmConfig, ConfigError, EnvConfig, TrainConfig
 from pimbot_rl.trainers.callbacks import Callback
-from pimbot_rl.trainers.config import AlgorithmConfig, ConfigError, EnvConfig, TrainConfig
 from pimbot_rl.trainers.errors import NonFiniteError
 from pimbot_rl.trainers.metrics import episode_metrics, metric_columns
 from pimbot_rl.trainers.trainer import Trainer, epsilon_at

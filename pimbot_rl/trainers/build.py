@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from pimbot_rl.config.schema import ConfigError, TrainConfig
 from pimbot_rl.envs import GameCore
 from pimbot_rl.envs.registry import make_core
 from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
@@ -20,7 +21,6 @@ from pimbot_rl.objectives.lio import LIOLoss
 from pimbot_rl.objectives.pg import PGLoss
 from pimbot_rl.objectives.updates import IncentiveUpdater
 from pimbot_rl.trainers.callbacks import Callback, EvalVideoCallback, LoggerCallback, ProgressBar
-from pimbot_rl.trainers.config import ConfigError, TrainConfig
 from pimbot_rl.transforms import AgentTransform
 from pimbot_rl.transforms.registry import build_transforms
 

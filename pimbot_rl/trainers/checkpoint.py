@@ -3,7 +3,7 @@
 * :func:`restore` (``resume=true``) takes the whole state: weights, optimiser moments, random
   streams, transforms and episode, so the run continues bit-identically. The checkpoint must
   come from the same learning problem (:meth:`TrainConfig.learning_signature
-  <pimbot_rl.trainers.config.TrainConfig.learning_signature>`).
+  <pimbot_rl.config.schema.TrainConfig.learning_signature>`).
 * :func:`restore_weights` (``pimbot-rl evaluate``) takes what a policy *is*: the weights, the
   transforms' state and the episode, into a trainer that may play another env of the same
   game (a transfer to the robot room), with other evaluation settings.
@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from pimbot_rl.config.schema import TrainConfig
 from pimbot_rl.trainers import io as rio
-from pimbot_rl.trainers.config import TrainConfig
 
 if TYPE_CHECKING:
     from pimbot_rl.trainers.trainer import Trainer

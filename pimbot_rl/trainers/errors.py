@@ -1,7 +1,7 @@
 """How a training run stops other than by finishing: the exceptions of :mod:`pimbot_rl.trainers`.
 
 :class:`~pimbot_rl.trainers.io.CheckpointError` (a damaged or foreign checkpoint) and
-:class:`~pimbot_rl.trainers.config.ConfigError` (an invalid field) live beside the code that
+:class:`~pimbot_rl.config.schema.ConfigError` (an invalid field) live beside the code that
 raises them and are re-exported here, so that one import gives every error a run can end with.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import signal
 
-from pimbot_rl.trainers.config import ConfigError
+from pimbot_rl.config.schema import ConfigError
 from pimbot_rl.trainers.io import CheckpointError
 
 __all__ = ["CheckpointError", "ConfigError", "NonFiniteError", "RunDirExistsError", "TrainingInterrupted"]

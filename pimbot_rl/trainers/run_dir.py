@@ -21,8 +21,8 @@ from typing import Any
 
 import yaml
 
+from pimbot_rl.config.schema import TrainConfig
 from pimbot_rl.trainers import io as rio
-from pimbot_rl.trainers.config import TrainConfig
 from pimbot_rl.trainers.errors import RunDirExistsError
 
 log = logging.getLogger("pimbot_rl")

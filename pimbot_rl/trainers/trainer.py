@@ -29,12 +29,12 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
+from pimbot_rl.config.schema import TrainConfig
 from pimbot_rl.trainers import checkpoint as checkpoint_api
 from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers import nonfinite
 from pimbot_rl.trainers.build import build_callbacks, build_learner
 from pimbot_rl.trainers.callbacks import Callback
-from pimbot_rl.trainers.config import TrainConfig
 
 # the errors are raised here and were defined here: this stays a place to import them from
 from pimbot_rl.trainers.errors import NonFiniteError, RunDirExistsError, TrainingInterrupted
@@ -70,7 +70,7 @@ class Trainer:
     """Trains ``n_seeds`` independent LIO (or PG) runs of one configuration in one process.
 
     Args:
-        cfg: a :class:`~pimbot_rl.trainers.config.TrainConfig` (validated here).
+        cfg: a :class:`~pimbot_rl.config.schema.TrainConfig` (validated here).
         callbacks: extra :class:`Callback` objects (the config's loggers, video and progress
             bar are added by :func:`~pimbot_rl.trainers.build.build_callbacks`).
 

@@ -277,8 +277,8 @@ def test_in_a_multirun_the_default_run_dir_is_the_job_output_dir():
 
 
 def test_prepare_job_skips_resumes_or_refuses(tmp_path):
+    from pimbot_rl.config.schema import AlgorithmConfig
     from pimbot_rl.trainers import TrainConfig, Trainer
-    from pimbot_rl.trainers.config import AlgorithmConfig
     from pimbot_rl.trainers.io import write_status
 
     def cfg(**kw):

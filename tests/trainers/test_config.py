@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from pimbot_rl import sweeps
-from pimbot_rl.trainers.config import (
+from pimbot_rl.config.schema import (
     RUN_ONLY_FIELDS,
     SCHEDULE_FIELDS,
     AlgorithmConfig,
