@@ -1,0 +1,188 @@
+"""Condition groups: a transform written for one condition, applied to its own rows only.
+
+A packed trainer (:mod:`pimbot_rl.trainers.packed`) trains several *condition groups* in one
+batch: group ``g`` owns the rows ``[start, stop)`` of the seed dim, and each group has its own
+manipulation, defence and adversary. :class:`RowGroup` wraps one ordinary transform so that it
+reads and rewrites only its group's rows, and everything else about it (stage, keys, state,
+online statistics, random streams) is the wrapped transform's own, exactly as in a run of that
+condition alone:
+
+* :meth:`RowGroup.apply_to` / :meth:`RowGroup.replay` slice the group's rows of every tensor,
+  let the wrapped transform rewrite them, and put them back between the untouched rows of
+  the other groups (``torch.cat``, so gradients flow through both parts);
+* :meth:`RowGroup.update` hands the wrapped transform the group's rows of the batch, so a
+  defence's statistics have the shape they have when the group trains alone;
+* ``state_dict`` / ``load_state_dict`` are the wrapped transform's (a job's checkpoint holds
+  the same transform state alone or packed).
+
+The seed (row) dim is the first dim of the data, or the one after the ``keys.LEAD_DIMS``
+leading copy dims that the LIO loss adds for its per-giver lookahead copies.
+
+Examples:
+    >>> import torch
+    >>> from pimbot_rl import keys
+    >>> from pimbot_rl.transforms import FakeIncentive
+    >>> t = RowGroup(FakeIncentive(0, value=50.0), start=1, stop=2, n_rows=3)
+    >>> inc = torch.zeros(3, 2, 2)
+    >>> out = t.apply_to({keys.INCENTIVE: inc})[keys.INCENTIVE]
+    >>> out[:, 0, 1].tolist()  # only row 1 (the group's seed) sends the fake gift
+    [0.0, 50.0, 0.0]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from pimbot_rl import keys
+from pimbot_rl.transforms._base import AgentTransform
+
+
+class RowGroup(AgentTransform):
+    """Apply ``transform`` to the rows ``[start, stop)`` of the seed dim, out of ``n_rows``.
+
+    Args:
+        transform: an :class:`~pimbot_rl.transforms.AgentTransform` built for one condition
+            (its random streams, if any, are those of the group's seeds: :meth:`set_seeds`).
+        start: first row of the group.
+        stop: one past its last row.
+        n_rows: rows of the whole batch (every tensor handed to the transform has this many
+            along its seed dim; anything else is an error that names the key).
+
+    Examples:
+        >>> from pimbot_rl.transforms import BypassPolicy
+        >>> g = RowGroup(BypassPolicy(0, action=1), start=0, stop=2, n_rows=4)
+        >>> g.stage, g.out_keys == BypassPolicy(0, action=1).out_keys, g.rows
+        ('act', True, range(0, 2))
+    """
+
+    def __init__(self, transform: AgentTransform, *, start: int, stop: int, n_rows: int) -> None:
+        if not isinstance(transform, AgentTransform):
+            raise TypeError(f"RowGroup wraps an AgentTransform, got {type(transform).__name__}")
+        for name, v in (("start", start), ("stop", stop), ("n_rows", n_rows)):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ValueError(f"{name} must be an int, got {v!r}")
+        if not 0 <= start < stop <= n_rows:
+            raise ValueError(
+                f"need 0 <= start < stop <= n_rows, got start={start}, stop={stop}, n_rows={n_rows}"
+            )
+        super().__init__(transform.agent, in_keys=list(transform.in_keys), out_keys=list(transform.out_keys))
+        self.inner = transform
+        self.start, self.stop, self.n_rows = int(start), int(stop), int(n_rows)
+        # what the act step, the loss and the registry ask of a transform: the wrapped one's answers
+        self.stage = transform.stage
+        self.adversarial = transform.adversarial
+        self.stochastic = transform.stochastic
+        self.read_keys = tuple(transform.read_keys)
+        if self.stage != "act":
+            self.in_keys_inv, self.out_keys_inv = [], []
+
+    @property
+    def rows(self) -> range:
+        """The rows of the seed dim this group owns."""
+        return range(self.start, self.stop)
+
+    def __getattr__(self, name: str) -> Any:
+        # attributes the registry and the tests read (action, receivers, value, ...) are the
+        # wrapped transform's; nn.Module's own lookup (parameters, buffers, submodules) first
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            if name.startswith("_"):
+                raise
+            inner = self._modules.get("inner")
+            if inner is None:
+                raise
+            return getattr(inner, name)
+
+    # ------------------------------------------------------------- the maths
+    def _row_dim(self, data: dict[NestedKey, Any]) -> int:
+        return int(data.get(keys.LEAD_DIMS, 0))
+
+    def _slice(self, data: dict[NestedKey, Any], dim: int) -> dict[NestedKey, Any]:
+        out: dict[NestedKey, Any] = {}
+        for k, v in data.items():
+            if isinstance(v, torch.Tensor) and v.dim() > dim:
+                if v.shape[dim] != self.n_rows:
+                    raise ValueError(
+                        f"RowGroup({type(self.inner).__name__}): {k!r} has {v.shape[dim]} rows along "
+                        f"its seed dim {dim}, expected the batch's {self.n_rows}"
+                    )
+                out[k] = v.narrow(dim, self.start, self.stop - self.start)
+            else:
+                out[k] = v
+        return out
+
+    def _merge(
+        self, data: dict[NestedKey, Any], result: dict[NestedKey, Any], dim: int
+    ) -> dict[NestedKey, Any]:
+        out = dict(data)
+        for k in self.out_keys:
+            if k not in result:
+                continue
+            full = data.get(k)
+            if full is None:
+                raise KeyError(
+                    f"RowGroup({type(self.inner).__name__}) writes {k!r}, which the other groups' "
+                    "rows do not have; a grouped transform may only rewrite keys it reads"
+                )
+            n = self.stop - self.start
+            parts = [full.narrow(dim, 0, self.start)] if self.start else []
+            parts.append(result[k])
+            if self.stop < self.n_rows:
+                parts.append(full.narrow(dim, self.stop, self.n_rows - self.stop))
+            if result[k].shape[dim] != n:
+                raise ValueError(
+                    f"RowGroup({type(self.inner).__name__}) returned {result[k].shape[dim]} rows of "
+                    f"{k!r} for a group of {n}"
+                )
+            out[k] = torch.cat(parts, dim) if len(parts) > 1 else result[k]
+        return out
+
+    def apply_to(self, data: dict[NestedKey, torch.Tensor]) -> dict[NestedKey, torch.Tensor]:
+        dim = self._row_dim(data)
+        return self._merge(data, self.inner.apply_to(self._slice(data, dim)), dim)
+
+    def replay(
+        self, data: dict[NestedKey, torch.Tensor], recorded: torch.Tensor | None
+    ) -> dict[NestedKey, torch.Tensor]:
+        dim = self._row_dim(data)
+        sub_recorded = None
+        if recorded is not None:
+            sub_recorded = self._slice({"recorded": recorded}, dim)["recorded"]
+        return self._merge(data, self.inner.replay(self._slice(data, dim), sub_recorded), dim)
+
+    # ------------------------------------------------------------- plumbing
+    def bind(self, *, stay_action: int | None = None, n_actions: int | None = None) -> RowGroup:
+        self.inner.bind(stay_action=stay_action, n_actions=n_actions)
+        return self
+
+    def set_seeds(self, seeds: Sequence[int]) -> None:
+        """The group's own seeds (one stream per row of the group)."""
+        if len(seeds) != self.stop - self.start:
+            raise ValueError(f"RowGroup: {len(seeds)} seeds for a group of {self.stop - self.start} rows")
+        self.inner.set_seeds(seeds)
+
+    def update(self, batch: TensorDictBase) -> None:
+        if batch.batch_dims == 0 or batch.shape[0] != self.n_rows:
+            raise ValueError(
+                f"RowGroup({type(self.inner).__name__}).update: expected a batch with {self.n_rows} "
+                f"rows first, got batch size {tuple(batch.shape)}"
+            )
+        self.inner.update(batch[self.start : self.stop])
+
+    def set_episode(self, episode: int) -> None:
+        self.inner.set_episode(episode)
+
+    def state_dict(self, *args, **kwargs):  # the wrapped transform's state, unprefixed
+        return self.inner.state_dict(*args, **kwargs)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        return self.inner.load_state_dict(state_dict, strict=strict, assign=assign)
+
+    def _repr_params(self) -> dict[str, Any]:
+        return {"transform": self.inner, "rows": f"{self.start}:{self.stop}", "n_rows": self.n_rows}

@@ -1,0 +1,143 @@
+"""RowGroup: a transform applied to its group's rows equals the transform run on those rows alone."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from pimbot_rl import keys
+from pimbot_rl.transforms.groups import RowGroup
+from pimbot_rl.transforms.registry import DEFENCES, MANIPULATIONS, build_transforms
+
+N, P, E, T, A = 3, 5, 4, 5, 3
+START, STOP = 1, 3  # the group's rows among P
+SEEDS = [10, 11, 12, 13, 14]
+
+CONDITIONS = [(m, "none") for m in MANIPULATIONS if m != "none"] + [
+    ("fake_incentive", d) for d in DEFENCES if d != "none"
+]
+
+
+def _build(manipulation: str, defence: str, seeds):
+    extra = {"action": 1} if manipulation == "bypass_policy" else {}
+    act, learn = build_transforms(
+        {"name": manipulation, **extra},
+        {"name": defence},
+        n_agents=N,
+        adversary=1,
+        stay_action=1,
+        r_max=2.0,
+        n_actions=A,
+        seeds=seeds,
+    )
+    return [*act, *learn]
+
+
+def _data(lead: int = 0, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    lead_shape = (2,) * lead
+    shape = (*lead_shape, P, E, T)
+    return {
+        keys.OBSERVATION: torch.rand(*shape, N, 7, generator=g),
+        keys.ACTION: torch.randint(0, A, (*shape, N), generator=g),
+        keys.INCENTIVE: torch.rand(*shape, N, N, generator=g) * 4 - 1,
+        keys.REWARD: torch.randn(*shape, N, 1, generator=g),
+        keys.OBJECTIVE_SCALE: torch.ones(*shape, N, 1),
+        keys.LEAD_DIMS: lead,
+    }
+
+
+def _rows(d: dict, lead: int) -> dict:
+    return {
+        k: v.narrow(lead, START, STOP - START) if isinstance(v, torch.Tensor) else v for k, v in d.items()
+    }
+
+
+def _batch(seed: int = 1) -> TensorDict:
+    d = _data(seed=seed)
+    td = TensorDict(
+        {
+            keys.INCENTIVE: d[keys.INCENTIVE],
+            keys.ACTION: d[keys.ACTION],
+            "valid": torch.ones(P, E, T, dtype=torch.bool),
+        },
+        batch_size=[P, E, T],
+    )
+    return td
+
+
+@pytest.mark.parametrize(("manipulation", "defence"), CONDITIONS)
+@pytest.mark.parametrize("lead", [0, 1])
+def test_group_rows_equal_the_transform_alone(manipulation, defence, lead):
+    grouped = [
+        RowGroup(t, start=START, stop=STOP, n_rows=P)
+        for t in _build(manipulation, defence, SEEDS[START:STOP])
+    ]
+    alone = _build(manipulation, defence, SEEDS[START:STOP])
+    # learn-time statistics first (a defence judges by what it has seen)
+    for g, a in zip(grouped, alone):
+        g.update(_batch())
+        a.update(_batch()[START:STOP])
+    data = _data(lead)
+    out_g, out_a = dict(data), _rows(data, lead)
+    for g, a in zip(grouped, alone):
+        out_g, out_a = g.apply_to(out_g), a.apply_to(out_a)
+    for k in (keys.ACTION, keys.INCENTIVE, keys.REWARD, keys.OBJECTIVE_SCALE):
+        got = out_g[k]
+        assert got.shape == data[k].shape
+        torch.testing.assert_close(got.narrow(lead, START, STOP - START), out_a[k], rtol=0, atol=0)
+        # the other groups' rows are untouched
+        for lo, hi in ((0, START), (STOP, P)):
+            torch.testing.assert_close(
+                got.narrow(lead, lo, hi - lo), data[k].narrow(lead, lo, hi - lo), rtol=0, atol=0
+            )
+    for g, a in zip(grouped, alone):
+        sg, sa = g.state_dict(), a.state_dict()
+        assert sg.keys() == sa.keys()
+        for k in sg:
+            torch.testing.assert_close(sg[k], sa[k], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    "manipulation", ["fake_incentive", "scaled_incentive", "random_incentive", "partial_communication"]
+)
+def test_replay_keeps_the_gradient_of_every_row(manipulation):
+    (t,) = _build(manipulation, "none", SEEDS[START:STOP])
+    g = RowGroup(t, start=START, stop=STOP, n_rows=P)
+    data = _data()
+    inc = data[keys.INCENTIVE].clone().requires_grad_(True)
+    recorded = data[keys.INCENTIVE].detach()
+    out = g.replay({**data, keys.INCENTIVE: inc}, recorded)[keys.INCENTIVE]
+    out.sum().backward()
+    # the other groups' rows pass through with gradient 1
+    assert bool((inc.grad[:START] == 1).all()) and bool((inc.grad[STOP:] == 1).all())
+    (t2,) = _build(manipulation, "none", SEEDS[START:STOP])
+    inc2 = data[keys.INCENTIVE][START:STOP].clone().requires_grad_(True)
+    t2.replay({**_rows(data, 0), keys.INCENTIVE: inc2}, recorded[START:STOP])[keys.INCENTIVE].sum().backward()
+    torch.testing.assert_close(inc.grad[START:STOP], inc2.grad, rtol=0, atol=0)
+
+
+def test_group_forwards_what_the_act_step_and_the_loss_ask():
+    (t,) = _build("bypass_policy", "none", None)
+    g = RowGroup(t, start=0, stop=2, n_rows=P)
+    assert (g.stage, g.adversarial, g.stochastic, g.out_keys) == (
+        t.stage,
+        t.adversarial,
+        t.stochastic,
+        t.out_keys,
+    )
+    assert g.action == t.action  # attributes of the wrapped transform (the registry checks them)
+
+
+def test_bad_rows_and_shapes_are_refused():
+    (t,) = _build("fake_incentive", "none", None)
+    with pytest.raises(ValueError, match="start < stop"):
+        RowGroup(t, start=2, stop=2, n_rows=P)
+    g = RowGroup(t, start=0, stop=2, n_rows=P)
+    with pytest.raises(ValueError, match="expected the batch's 5"):
+        g.apply_to({keys.INCENTIVE: torch.zeros(4, N, N)})
+    with pytest.raises(ValueError, match="2 rows"):
+        g.set_seeds([1, 2, 3])
+    with pytest.raises(TypeError, match="AgentTransform"):
+        RowGroup(torch.nn.Identity(), start=0, stop=1, n_rows=2)
