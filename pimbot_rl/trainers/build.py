@@ -46,13 +46,41 @@ def build_core(cfg: TrainConfig) -> GameCore:
         raise ConfigError(f"env ({e.kind}): {err}") from None
 
 
-def build_learner(cfg: TrainConfig, device: torch.device) -> Learner:
+def build_run_transforms(
+    cfg: TrainConfig, core: GameCore
+) -> tuple[list[AgentTransform], list[AgentTransform]]:
+    """``(act, learn)`` transforms of ``cfg``'s manipulation and defence, for its seeds."""
+    try:
+        return build_transforms(
+            cfg.manipulation,
+            cfg.defence,
+            n_agents=core.n_agents,
+            adversary=cfg.adversary,
+            stay_action=core.stay_action,
+            r_max=cfg.algorithm.r_max,
+            n_actions=core.n_actions,
+            seeds=cfg.seed_list,
+        )
+    except (TypeError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+
+
+def build_learner(
+    cfg: TrainConfig,
+    device: torch.device,
+    *,
+    seeds: Sequence[int] | None = None,
+    transforms: tuple[list[AgentTransform], list[AgentTransform]] | None = None,
+) -> Learner:
     """Everything ``cfg`` trains, for its seeds, on ``device``.
 
     Seed ``s`` initialises its policy and then its incentive network from one generator
     seeded with ``s``, so a seed's initial weights do not depend on the other seeds.
+    ``seeds`` / ``transforms`` (act, learn) replace the config's (a packed trainer's rows and
+    its groups' transforms, :mod:`pimbot_rl.trainers.packed`).
     """
-    a, seeds = cfg.algorithm, cfg.seed_list
+    a = cfg.algorithm
+    seeds = cfg.seed_list if seeds is None else [int(s) for s in seeds]
     core = build_core(cfg)
     gens = [torch.Generator().manual_seed(int(s) & 0x7FFFFFFFFFFFFFFF) for s in seeds]
     shape = (len(seeds),)
@@ -65,19 +93,7 @@ def build_learner(cfg: TrainConfig, device: torch.device) -> Learner:
         epsilon=a.epsilon_start,
         generators=gens,
     ).to(device)
-    try:
-        act_transforms, learn_transforms = build_transforms(
-            cfg.manipulation,
-            cfg.defence,
-            n_agents=core.n_agents,
-            adversary=cfg.adversary,
-            stay_action=core.stay_action,
-            r_max=a.r_max,
-            n_actions=core.n_actions,
-            seeds=seeds,
-        )
-    except (TypeError, ValueError) as err:
-        raise ConfigError(str(err)) from None
+    act_transforms, learn_transforms = build_run_transforms(cfg, core) if transforms is None else transforms
     if a.name != "lio":
         loss = PGLoss(policy, gamma=a.gamma, entropy_coeff=a.entropy_coeff, learn_transforms=learn_transforms)
         return Learner(core, policy, None, act_transforms, learn_transforms, loss, None)

@@ -85,13 +85,24 @@ class Trainer:
     """
 
     def __init__(self, cfg: TrainConfig, callbacks: Sequence[Callback] = ()) -> None:
-        self.cfg = cfg.validate()
+        self._build(cfg.validate(), cfg.seed_list, None, callbacks)
+
+    def _build(
+        self,
+        cfg: TrainConfig,
+        seeds: Sequence[int],
+        transforms: tuple[list, list] | None,
+        callbacks: Sequence[Callback],
+    ) -> None:
+        """Build the learner of ``cfg`` for the rows ``seeds`` (with ``transforms`` instead of
+        the config's, for a packed trainer's groups)."""
+        self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         self.device = torch.device(cfg.device)
-        self.seeds = cfg.seed_list
+        self.seeds = list(seeds)
         self.n_seeds = len(self.seeds)
         self.game = cfg.env.game
-        parts = build_learner(cfg, self.device)
+        parts = build_learner(cfg, self.device, seeds=self.seeds, transforms=transforms)
         self.core, self.policy, self.incentive = parts.core, parts.policy, parts.incentive
         self.act_transforms, self.learn_transforms = parts.act_transforms, parts.learn_transforms
         self.loss, self.updater = parts.loss, parts.updater
@@ -278,9 +289,13 @@ class Trainer:
             **fields,
         )
 
+    def _open(self) -> None:
+        """Make the run directory ready (new, resumed or replaced) and open its ``eval.csv``."""
+        self._csv = open_run(self.run_dir, self.cfg, self.columns, self._resume_from)
+
     def _train_locked(self) -> dict[str, Any]:
         cfg, stop = self.cfg, self._stop
-        csv_file = open_run(self.run_dir, cfg, self.columns, self._resume_from)
+        self._open()
         self._fire("on_setup")
         # handlers first: whoever sees "running" can count on SIGINT/SIGTERM being handled
         stop.install()
@@ -290,7 +305,7 @@ class Trainer:
         try:
             try:
                 self._write_status("running", pid=os.getpid())
-                self._loop(csv_file)
+                self._loop()
             except KeyboardInterrupt:
                 if stop.signum is None:
                     stop.signum = signal.SIGINT
@@ -340,7 +355,7 @@ class Trainer:
             "wall_time_s": elapsed,
         }
 
-    def _loop(self, csv_file: rio.EvalCSV) -> None:
+    def _loop(self) -> None:
         cfg = self.cfg
         while self.episode < cfg.episodes:
             self._consistent = False
@@ -350,19 +365,19 @@ class Trainer:
             nonfinite.check_losses(self, losses)
             self._fire("on_iteration_end", losses)
             if self.episode // cfg.eval_every > before // cfg.eval_every or self.episode >= cfg.episodes:
-                self._evaluate_and_log(csv_file)
+                self._evaluate_and_log()
             self._consistent = True
             if self.episode // cfg.checkpoint_every > before // cfg.checkpoint_every:
                 self.save_checkpoint()
             if self._stop.signum is not None:
                 break
 
-    def _evaluate_and_log(self, csv_file: rio.EvalCSV) -> None:
+    def _evaluate_and_log(self) -> None:
         # NaN policies still sample (as action 0): never report such an evaluation
         nonfinite.check_state(self, then="training stopped, ")
         metrics = self.evaluate()
         rows = self._rows(metrics)
-        csv_file.append(rows)
+        self._csv.append(rows)
         self._write_status("running")
         self._final_metrics = {k: v.tolist() for k, v in metrics.items()}
         self.last_eval = {k: float(v.float().mean()) for k, v in metrics.items()}
