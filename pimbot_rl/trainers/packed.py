@@ -50,7 +50,7 @@ from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers import nonfinite
 from pimbot_rl.trainers.build import build_callbacks, build_core, build_run_transforms
 from pimbot_rl.trainers.callbacks import Callback
-from pimbot_rl.trainers.config import RUN_ONLY_FIELDS, TrainConfig, config_differences
+from pimbot_rl.config.schema import RUN_ONLY_FIELDS, TrainConfig, config_differences
 from pimbot_rl.trainers.errors import NonFiniteError
 from pimbot_rl.trainers.run_dir import locked, open_run
 from pimbot_rl.trainers.trainer import EVAL_SALT, Trainer
@@ -86,6 +86,7 @@ def pack_key(cfg: TrainConfig) -> str:
         >>> pack_key(a) == pack_key(b), pack_key(a) == pack_key(TrainConfig(episodes=10, run_dir="c"))
         (True, False)
     """
+    cfg = cfg.validate()
     d = _packed_view(cfg)
     if unpackable_reason(cfg):
         d["_alone"] = str(Path(cfg.run_dir).absolute())

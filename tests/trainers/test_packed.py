@@ -9,6 +9,7 @@ manipulation x defence of the registries, and each job's run directory is that o
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -16,6 +17,7 @@ import pandas as pd
 import pytest
 import torch
 
+from pimbot_rl.config.schema import EnvConfig
 from pimbot_rl.trainers import TrainConfig, Trainer
 from pimbot_rl.trainers.io import load_checkpoint, read_status
 from pimbot_rl.trainers.packed import PackedTrainer, group_jobs, pack_key, train_packed
@@ -71,7 +73,10 @@ def test_a_packed_job_is_the_job_alone(tmp_path, every_condition_packed, j):
     assert len(_csv(packed)) == 2 * (EPISODES // 50)
     _same_run(packed, alone)
     # the job's checkpoint is the one it writes alone: same entries, same shapes, same values
-    a, b = load_checkpoint(f"{packed.run_dir}/checkpoint.pt"), load_checkpoint(f"{alone.run_dir}/checkpoint.pt")
+    a, b = (
+        load_checkpoint(f"{packed.run_dir}/checkpoint.pt"),
+        load_checkpoint(f"{alone.run_dir}/checkpoint.pt"),
+    )
     assert a.keys() == b.keys()
     for name in ("policy", "incentive"):
         for x, y in zip(a[name], b[name]):
@@ -85,16 +90,23 @@ def test_a_packed_job_is_the_job_alone(tmp_path, every_condition_packed, j):
 
 def test_coupled_four_agent_jobs_pack(tmp_path):
     """The reference learner's coupled update (N = 4, create_graph) under reverse policy and bypass."""
-    kw = dict(env={"name": "er_4_2", "kind": "escape_room", "n_agents": 4, "min_at_lever": 2},
-              episodes=30, eval_every=15, checkpoint_every=30)
-    algo = {"incentive_update": "coupled", "lookahead_mode": "create_graph", "outer_epsilon": 0.0,
-            "adam_eps_style": "tf", "cost_units": "sigmoid"}
-    cfgs = [_cfg(tmp_path / "p", m, [m == "none", 7], m, algorithm=algo, **kw)
-            for m in ("none", "reverse_policy", "bypass_policy")]
-    cfgs = [TrainConfig.from_dict({**c.to_dict(), "seeds": [3 + i, 9]}) for i, c in enumerate(cfgs)]
+    cfgs = []
+    for i, m in enumerate(("none", "reverse_policy", "bypass_policy")):
+        c = _cfg(tmp_path / "p", m, [3 + i, 9], m, episodes=30, eval_every=15, checkpoint_every=30)
+        c.env = EnvConfig(name="er_4_2", n_agents=4, min_at_lever=2)
+        c.algorithm = dataclasses.replace(
+            c.algorithm,
+            incentive_update="coupled",
+            lookahead_mode="create_graph",
+            outer_epsilon=0.0,
+            adam_eps_style="tf",
+            cost_units="sigmoid",
+        )
+        cfgs.append(c.validate())
+    assert cfgs[0].resolved_lookahead_mode == "create_graph"
     PackedTrainer(cfgs).train()
     for c in cfgs:
-        alone = TrainConfig.from_dict({**c.to_dict(), "run_dir": str(tmp_path / "a" / c.manipulation["name"])})
+        alone = dataclasses.replace(c, run_dir=str(tmp_path / "a" / c.manipulation["name"]))
         Trainer(alone).train()
         _same_run(c, alone)
 
@@ -111,7 +123,9 @@ def test_checkpoints_resume_across_packing(tmp_path):
     _same_run(half[0], full[0])
     third = _cfg(tmp_path / "half", "third", [5], "none", episodes=EPISODES // 2)
     Trainer(third).train()  # at the same episode as job 1, so they pack
-    more = [TrainConfig.from_dict({**c.to_dict(), "episodes": EPISODES, "resume": True}) for c in (half[1], third)]
+    more = [
+        TrainConfig.from_dict({**c.to_dict(), "episodes": EPISODES, "resume": True}) for c in (half[1], third)
+    ]
     PackedTrainer(more).train()
     _same_run(half[1], full[1])
 
@@ -132,13 +146,13 @@ def test_a_diverging_job_fails_alone(tmp_path):
 
 def test_what_cannot_pack_is_refused_by_name(tmp_path):
     a = _cfg(tmp_path, "a", [0])
-    b = _cfg(tmp_path, "b", [0], algorithm={"lr_actor": 1e-3})
+    b = TrainConfig.from_dict({**_cfg(tmp_path, "b", [0]).to_dict(), "episodes": 50})
     assert pack_key(a) != pack_key(b)
-    with pytest.raises(ValueError, match="algorithm.lr_actor"):
+    with pytest.raises(ValueError, match="differ in episodes"):
         PackedTrainer([a, b])
-    r = _cfg(tmp_path, "r", [0], env={"name": "er_2_1", "kind": "escape_room", "randomize": True})
+    r = _cfg(tmp_path, "r", [0], env=EnvConfig(randomize=True))
     with pytest.raises(ValueError, match="randomize"):
-        PackedTrainer([r, _cfg(tmp_path, "r2", [1], env={"name": "er_2_1", "kind": "escape_room", "randomize": True})])
+        PackedTrainer([r, _cfg(tmp_path, "r2", [1], env=EnvConfig(randomize=True))])
     with pytest.raises(ValueError, match="share the run_dir"):
         PackedTrainer([a, _cfg(tmp_path, "a", [1])])
     assert math.isfinite(len(group_jobs([a, b, r])))
