@@ -38,13 +38,14 @@ def _parser() -> argparse.ArgumentParser:
         "--workers",
         type=int,
         default=None,
-        help="parallel jobs (default: one per core; local, joblib and submitit_local)",
+        help="parallel processes (default: one per core; packed, local, joblib and submitit_local)",
     )
     p.add_argument(
         "--launcher",
         choices=LAUNCHERS,
-        default="local",
-        help="how the jobs run: local (default: subprocesses, one per core), or as one Hydra multirun "
+        default="packed",
+        help="how the jobs run: packed (default: the jobs of one room and learner train as one batch, "
+        "one process per pack, one per core), local (one subprocess per job), or as one Hydra multirun "
         "through a launcher plugin (pip install 'pimbot-rl[sweeps]'): joblib (local processes), "
         "submitit_local (submitit on this machine), submitit_slurm (a SLURM array, "
         "hydra/launcher=slurm), ray (one Ray task per job on a Ray cluster, pip install 'pimbot-rl[ray]'; "
@@ -104,7 +105,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_reproduce(argv: Sequence[str]) -> None:
-    from pimbot_rl.experiments.grid import HYDRA_LAUNCHERS, paper_grid
+    from pimbot_rl.experiments.grid import HYDRA_LAUNCHERS, LOCAL_LAUNCHERS, paper_grid
 
     p = _parser()
     args = p.parse_args(list(argv))
@@ -115,14 +116,14 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
     for extra in args.extra_seeds:
         if not Path(extra).is_dir():
             p.error(f"--extra-seeds {extra}: not a directory")
-    if args.hydra_override and args.launcher == "local":
+    if args.hydra_override and args.launcher in LOCAL_LAUNCHERS:
         p.error("--hydra-override needs --launcher joblib, submitit_local, submitit_slurm or ray")
     if args.ray_address and args.launcher != "ray":
         p.error("--ray-address needs --launcher ray")
     bad = [o for o in args.hydra_override if not o.lstrip("+~").startswith(("hydra.", "hydra/"))]
     if bad:
         p.error(f"--hydra-override takes Hydra settings (hydra.KEY=VALUE or hydra/GROUP=NAME), got {bad}")
-    if args.launcher != "local" and not args.report_only and not args.list:
+    if args.launcher not in LOCAL_LAUNCHERS and not args.report_only and not args.list:
         from pimbot_rl.experiments.launch import MissingLauncherError, require_launcher
 
         try:

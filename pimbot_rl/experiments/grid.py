@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -239,6 +240,57 @@ def run_job(job: Job, root: Path, log_dir: Path) -> dict:
     }
 
 
+def run_grid_packed(jobs: Sequence[Job], root: Path, workers: int | None = None, echo=print) -> list[dict]:
+    """Run ``jobs`` as packs (:mod:`pimbot_rl.experiments.packing`): the jobs of one room and
+    learner train as row blocks of one process, up to ``workers`` processes at a time.
+
+    Complete runs are reused and unfinished ones resume, as with :func:`run_grid`. A job's
+    ``wall_s`` is its share (by rows) of its pack's wall time, so that the jobs' times add up
+    to the processes' time.
+    """
+    from pimbot_rl.config.compose import compose_config
+    from pimbot_rl.experiments.packing import run_packs
+
+    root = Path(root)
+    results: list[dict] = []
+    todo: dict[str, tuple[Job, Any]] = {}
+    for job in jobs:
+        run_dir = job.run_dir(root)
+        if _complete(run_dir, job.overrides):
+            results.append({"job": job.name, "status": "reused", "wall_s": 0.0})
+            continue
+        resume = (run_dir / "checkpoint.pt").exists()
+        flags = ["threads=1", "progress=false", "resume=true" if resume else "overwrite=true"]
+        cfg = compose_config([*job.overrides, f"run_dir={run_dir}", *flags])
+        todo[str(cfg.run_dir)] = (job, cfg)
+    if todo:
+        done = run_packs([c for _, c in todo.values()], root / "logs", workers=workers, echo=echo)
+        rows = {}
+        for r in done.values():
+            rows[r["pack"]] = rows.get(r["pack"], 0) + 1
+        for run_dir, (job, cfg) in todo.items():
+            r = done[run_dir]
+            pack_rows = sum(
+                len(c.seed_list) for j, c in todo.values() if done[str(c.run_dir)]["pack"] == r["pack"]
+            )
+            ok = r["status"] == "complete"
+            results.append(
+                {
+                    "job": job.name,
+                    "status": "ok" if ok else f"failed ({r.get('error', 'see the pack log')})",
+                    "wall_s": r["wall_s"] * len(cfg.seed_list) / max(pack_rows, 1),
+                    "pack": r["pack"],
+                    "resumed": bool(cfg.resume),
+                }
+            )
+            (root / "logs").mkdir(parents=True, exist_ok=True)
+            (root / "logs" / f"{job.name}.log").write_text(
+                f"trained in pack {r['pack']} ({r['pack_jobs']} jobs): see pack_{r['pack']}.log\n"
+                f"status: {r['status']}{'' if ok else ': ' + str(r.get('error'))}\n"
+            )
+    return results
+
+
 def run_grid(jobs: Sequence[Job], root: Path, workers: int | None = None, echo=print) -> list[dict]:
     """Run ``jobs`` in parallel (``workers`` processes, default: one per core)."""
     root = Path(root)
@@ -256,8 +308,11 @@ def run_grid(jobs: Sequence[Job], root: Path, workers: int | None = None, echo=p
     return results
 
 
-#: ``reproduce --launcher`` choices; ``local`` is :func:`run_grid`, the others :func:`run_grid_hydra`
-LAUNCHERS = ("local", "joblib", "submitit_local", "submitit_slurm", "ray")
+#: ``reproduce --launcher`` choices: ``packed`` (the default) is :func:`run_grid_packed`, ``local``
+#: :func:`run_grid` (one process per job), the others :func:`run_grid_hydra`
+LAUNCHERS = ("packed", "local", "joblib", "submitit_local", "submitit_slurm", "ray")
+#: the launchers that run on this machine without a Hydra plugin
+LOCAL_LAUNCHERS = ("packed", "local")
 #: the hydra/launcher preset each launcher uses (``slurm``: submitit_slurm with our defaults,
 #: pimbot_rl/configs/hydra/launcher/slurm.yaml)
 HYDRA_LAUNCHERS = {

@@ -99,7 +99,7 @@ def reproduce(
     episodes: int,
     seeds: int,
     algorithm: str,
-    launcher: str = "local",
+    launcher: str = "packed",
     workers: int | None = None,
     hydra_overrides: Sequence[str] = (),
     ray_address: str | None = None,
@@ -111,17 +111,20 @@ def reproduce(
 
     ``argv`` is the ``reproduce`` command line, as ``run_info.json`` records it (the report shows
     it with placeholders for absolute paths, :func:`portable_command`); the other arguments are
-    its options. With ``launcher="local"`` the jobs are subprocesses
-    (:func:`~pimbot_rl.experiments.grid.run_grid`), otherwise one Hydra multirun
+    its options. With ``launcher="packed"`` the jobs train as packs, one process per room and
+    learner (:func:`~pimbot_rl.experiments.grid.run_grid_packed`); with ``"local"`` one
+    subprocess per job (:func:`~pimbot_rl.experiments.grid.run_grid`); otherwise one Hydra multirun
     (:func:`~pimbot_rl.experiments.grid.run_grid_hydra`). Returns the report's path, its claims
     and the results of the jobs that failed.
     """
-    from pimbot_rl.experiments.grid import incentive_update_of, run_grid, run_grid_hydra
+    from pimbot_rl.experiments.grid import incentive_update_of, run_grid, run_grid_hydra, run_grid_packed
     from pimbot_rl.experiments.report import build_report
 
     t0 = time.perf_counter()
     if report_only:
         results = []
+    elif launcher == "packed":
+        results = run_grid_packed(jobs, root, workers)
     elif launcher == "local":
         results = run_grid(jobs, root, workers)
     else:

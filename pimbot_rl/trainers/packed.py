@@ -45,12 +45,12 @@ from typing import Any
 
 import torch
 
+from pimbot_rl.config.schema import RUN_ONLY_FIELDS, TrainConfig, config_differences
 from pimbot_rl.trainers import checkpoint as checkpoint_api
 from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers import nonfinite
 from pimbot_rl.trainers.build import build_callbacks, build_core, build_run_transforms
 from pimbot_rl.trainers.callbacks import Callback
-from pimbot_rl.config.schema import RUN_ONLY_FIELDS, TrainConfig, config_differences
 from pimbot_rl.trainers.errors import NonFiniteError
 from pimbot_rl.trainers.run_dir import locked, open_run
 from pimbot_rl.trainers.trainer import EVAL_SALT, Trainer
