@@ -45,6 +45,9 @@ LAUNCHER_PLUGINS: dict[str, tuple[tuple[str, ...], str, str]] = {
         "the hydra-submitit-launcher Hydra plugin",
         "sweeps",
     ),
+    # our own plugin (hydra_plugins/pimbot_packed_launcher): the jobs that can share a batch train
+    # as one process (pimbot_rl.experiments.packing); needs nothing beyond pimbot-rl itself
+    "packed": (("hydra_plugins.pimbot_packed_launcher",), "the pimbot_packed_launcher plugin", ""),
     # our own plugin (hydra_plugins/pimbot_ray_launcher, part of this package) on Ray's task API
     "ray": (("hydra_plugins.pimbot_ray_launcher", "ray"), "Ray (the ray package)", "ray"),
 }

@@ -45,7 +45,7 @@ from typing import Any
 
 import torch
 
-from pimbot_rl.config.schema import RUN_ONLY_FIELDS, TrainConfig, config_differences
+from pimbot_rl.config.schema import RUN_ONLY_FIELDS, ConfigError, TrainConfig, config_differences
 from pimbot_rl.trainers import checkpoint as checkpoint_api
 from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers import nonfinite
@@ -448,6 +448,17 @@ def train_packed(
     from their last checkpoints without it.
     """
     results: dict[str, dict[str, Any]] = {}
+    usable = []
+    for c in cfgs:  # a job whose condition cannot be built fails alone, not its whole pack
+        try:
+            build_run_transforms(c, build_core(c))
+        except ConfigError as err:
+            results[str(c.run_dir)] = {"status": "failed", "error": str(err)}
+            Path(c.run_dir).mkdir(parents=True, exist_ok=True)
+            rio.write_status(c.run_dir, status="failed", reason=str(err))
+            continue
+        usable.append(c)
+    cfgs = usable
     for pack in group_jobs(cfgs):
         todo = [cfgs[i] for i in pack]
         while todo:

@@ -1,0 +1,83 @@
+"""hydra/launcher=packed and reproduce's packed default: one process per pack, one run dir per job.
+
+The multiruns are real ``pimbot-rl train -m`` subprocesses. A packed job's ``eval.csv`` is the
+job trained alone (the trainer-level guarantee is tested in tests/trainers/test_packed.py);
+here: the launcher composes, packs, skips and fails jobs as Hydra's other launchers do.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from pimbot_rl.config.compose import compose_config
+from pimbot_rl.experiments.aggregate import collect, find_run_dirs
+from pimbot_rl.experiments.packing import plan_packs
+from pimbot_rl.trainers import Trainer
+
+TINY = ["episodes=60", "n_seeds=2", "eval_every=30", "n_eval=2", "progress=false"]
+CONDITIONS = "manipulation=none,partial_communication,fake_incentive"
+
+
+def _train_m(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, WANDB_MODE="offline", PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    cmd = [
+        sys.executable,
+        "-m",
+        "pimbot_rl.cli",
+        "train",
+        "-m",
+        *args,
+        "hydra/launcher=packed",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    ]
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
+
+
+def test_a_packed_multirun_gives_each_job_its_run_alone(tmp_path):
+    out = _train_m(tmp_path, CONDITIONS, *TINY)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "3 job(s) in 1 pack(s)" in out.stderr + out.stdout
+    runs = find_run_dirs(tmp_path / "sweep")
+    assert len(runs) == 3
+    table, _ = collect(tmp_path / "sweep")
+    assert set(table["manipulation.name"]) == {"none", "partial_communication", "fake_incentive"}
+    for run in runs:
+        status = json.loads((run / "status.json").read_text())
+        assert status["status"] == "complete" and status["pack_jobs"] == 3
+        assert (run / ".hydra" / "overrides.yaml").is_file()
+        name = next(p for p in run.name.split(",") if p.startswith("manipulation="))
+        alone = compose_config([name, *TINY, f"run_dir={tmp_path / 'alone' / name.split('=')[1]}"])
+        Trainer(alone).train()
+        pd.testing.assert_frame_equal(
+            pd.read_csv(run / "eval.csv"), pd.read_csv(Path(alone.run_dir) / "eval.csv"), rtol=1e-5, atol=1e-6
+        )
+    # a re-launch skips the complete runs
+    again = _train_m(tmp_path, CONDITIONS, *TINY)
+    assert again.returncode == 0 and (again.stderr + again.stdout).count("skipped:") == 3
+
+
+def test_a_job_with_a_bad_config_fails_alone(tmp_path):
+    out = _train_m(tmp_path, "manipulation=fake_incentive", "adversary=0,5", *TINY)
+    # agent 5 does not exist in ER(2,1): that job fails with the reason, the other trains
+    assert out.returncode != 0
+    assert "adversary: must be an agent index in [0, 2)" in out.stderr + out.stdout
+    ok = [r for r in find_run_dirs(tmp_path / "sweep") if (r / "eval.csv").exists()]
+    assert len(ok) == 1
+
+
+def test_plan_packs_keeps_rooms_and_resume_episodes_apart(tmp_path):
+    def cfg(*ov):
+        return compose_config([*TINY, f"run_dir={tmp_path / '_'.join(ov).replace('=', '-')}", *ov])
+
+    cfgs = [cfg("manipulation=none"), cfg("manipulation=fake_incentive"), cfg("env=ipd"), cfg("env=er_4_2")]
+    packs = plan_packs(cfgs)
+    assert sorted(len(p.cfgs) for p in packs) == [1, 1, 2]
+    assert packs[0].cfgs[0].env.name == "er_4_2"  # longest first
+    small = plan_packs(cfgs[:2], max_rows=2)  # 4 rows, at most 2 per pack
+    assert [len(p.cfgs) for p in small] == [1, 1]
