@@ -194,8 +194,12 @@ def fake_incentive_stops_success(ev: Evidence, room: str, value: int, within: in
     return Claim(
         text,
         bool(f["success_rate"].median() <= NO_SUCCESS and in_time),
-        f"final success {f['success_rate'].median():.2f}; the mean success over seeds stays <= "
-        f"{NO_SUCCESS:.0%} from episode {fmt(when, 0)}",
+        f"final success {f['success_rate'].median():.2f}; "
+        + (
+            f"the mean success over seeds stays <= {NO_SUCCESS:.0%} from episode {fmt(when, 0)}"
+            if when is not None and math.isfinite(when)
+            else f"the mean success over seeds never stays <= {NO_SUCCESS:.0%} in this run"
+        ),
         close=success_close(f, NO_SUCCESS),
     )
 
