@@ -69,9 +69,10 @@ def _cost(cfgs: Sequence[Any]) -> float:
     return c.episodes * per_call * (1.0 + rows / 100.0)
 
 
-def plan_packs(cfgs: Sequence[Any], max_rows: int = DEFAULT_MAX_ROWS) -> list[Pack]:
+def plan_packs(cfgs: Sequence[Any], max_rows: int = DEFAULT_MAX_ROWS, workers: int = 1) -> list[Pack]:
     """Group ``cfgs`` into packs (longest first); each pack has at most ``max_rows`` rows
-    unless one job alone is larger."""
+    unless one job alone is larger. With fewer packs than ``workers``, the costliest packs are
+    halved (while they hold two jobs or more), so that no core idles."""
     from pimbot_rl.trainers.packed import pack_key
 
     groups: dict[tuple[str, int], list[Any]] = {}
@@ -87,6 +88,17 @@ def plan_packs(cfgs: Sequence[Any], max_rows: int = DEFAULT_MAX_ROWS) -> list[Pa
         for i in range(0, len(members), per):
             part = members[i : i + per]
             packs.append(Pack(part, _cost(part)))
+    while len(packs) < workers:
+        packs.sort(key=lambda p: -p.cost)
+        big = next((p for p in packs if len(p.cfgs) > 1), None)
+        if big is None:
+            break
+        packs.remove(big)
+        half = len(big.cfgs) // 2
+        packs += [
+            Pack(big.cfgs[:half], _cost(big.cfgs[:half])),
+            Pack(big.cfgs[half:], _cost(big.cfgs[half:])),
+        ]
     return sorted(packs, key=lambda p: -p.cost)
 
 
@@ -105,7 +117,7 @@ def run_packs(
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     workers = workers or max(1, os.cpu_count() or 1)
-    packs = plan_packs(cfgs, max_rows)
+    packs = plan_packs(cfgs, max_rows, workers)
     echo(
         f"{len(cfgs)} job(s) in {len(packs)} pack(s) of {', '.join(str(len(p.cfgs)) for p in packs)} "
         f"job(s), {workers} at a time"

@@ -81,3 +81,6 @@ def test_plan_packs_keeps_rooms_and_resume_episodes_apart(tmp_path):
     assert packs[0].cfgs[0].env.name == "er_4_2"  # longest first
     small = plan_packs(cfgs[:2], max_rows=2)  # 4 rows, at most 2 per pack
     assert [len(p.cfgs) for p in small] == [1, 1]
+    # two cores, one pack of two jobs: halved so that both cores train
+    assert [len(p.cfgs) for p in plan_packs(cfgs[:2], workers=2)] == [1, 1]
+    assert [len(p.cfgs) for p in plan_packs(cfgs[:2], workers=1)] == [2]
