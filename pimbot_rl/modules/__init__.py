@@ -1,5 +1,8 @@
-"""Networks of pimbot_rl agents (independent per agent and per seed) and the interfaces the
-objectives need from them (:mod:`pimbot_rl.modules.interfaces`)."""
+"""Networks of pimbot_rl agents and the interfaces the objectives need from them.
+
+The networks are independent per agent and per seed; :mod:`pimbot_rl.modules.interfaces` says what
+the objectives need from a network.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""What the objectives need from a network: :class:`typing.Protocol`\\ s and their lookup.
+"""What the objectives need from a network: protocols (:class:`typing.Protocol`) and their lookup.
 
 The losses of :mod:`pimbot_rl.objectives` never call a network's ``forward``: they evaluate it at
 explicit parameters (θ, θ̂ or a stack of giver copies of θ̂), so a network is usable by them if it
@@ -23,10 +23,10 @@ from torch import nn
 
 @runtime_checkable
 class FunctionalPolicy(Protocol):
-    """A per-agent policy evaluated at explicit parameters (what :class:`~pimbot_rl.objectives.PGLoss`
-    and :class:`~pimbot_rl.objectives.LIOLoss` call).
+    """A per-agent policy evaluated at explicit parameters.
 
-    Parameters are a list of tensors, each ``[*P, N, ...]`` (``P`` the seed dims of
+    This is what :class:`~pimbot_rl.objectives.PGLoss` and :class:`~pimbot_rl.objectives.LIOLoss`
+    call. Parameters are a list of tensors, each ``[*P, N, ...]`` (``P`` the seed dims of
     ``param_shape``, ``N`` the agents); observations are ``[*P?, *B, N, obs]``.
     """
 
@@ -68,8 +68,10 @@ class FunctionalPolicy(Protocol):
 
 @runtime_checkable
 class FirstOrderPolicy(FunctionalPolicy, Protocol):
-    """A :class:`FunctionalPolicy` that also gives per-sample gradient factors, which
-    ``LIOLoss(lookahead_mode="first_order")`` contracts into gradient kernels (docs/SCIENCE.md §3.6)."""
+    """A :class:`FunctionalPolicy` that also gives per-sample gradient factors.
+
+    ``LIOLoss(lookahead_mode="first_order")`` contracts them into gradient kernels (docs/SCIENCE.md §3.6).
+    """
 
     def log_prob_grad_features(
         self,
@@ -78,15 +80,20 @@ class FirstOrderPolicy(FunctionalPolicy, Protocol):
         action: torch.Tensor,
         epsilon: float | None = None,
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per layer ``(A_l, Δ_l)``: inputs and back-propagated errors of ``log π(action | obs)``,
-        in the layout :func:`~pimbot_rl.modules.lio.gradient_kernel` contracts."""
+        """Per layer ``(A_l, Δ_l)``: inputs and back-propagated errors of ``log π(action | obs)``.
+
+        The layout is the one :func:`~pimbot_rl.modules.lio.gradient_kernel` contracts.
+        """
         ...
 
 
 @runtime_checkable
 class FunctionalIncentive(Protocol):
-    """A per-agent incentive function evaluated at explicit parameters (what
-    :class:`~pimbot_rl.objectives.LIOLoss` calls); row ``i`` of its output is what agent ``i`` gives."""
+    """A per-agent incentive function evaluated at explicit parameters.
+
+    This is what :class:`~pimbot_rl.objectives.LIOLoss` calls; row ``i`` of its output is what agent
+    ``i`` gives.
+    """
 
     n_agents: int
     r_max: float

@@ -204,6 +204,7 @@ class PolicyNet(_AgentNet):
         return probs
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Action probabilities ``π_ε`` ``[*P, *B, N, |A|]`` under the module's own parameters."""
         return mixture_probs(self.mlp(obs), self.epsilon)
 
 
@@ -342,6 +343,7 @@ class IncentiveNet(_AgentNet):
         return incentive
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Incentives ``[*B, N, N]`` under the module's own parameters (see :meth:`functional`)."""
         return self.functional(self.parameter_list(), obs, action)
 
 
@@ -452,6 +454,7 @@ class LIOActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict):
+        """Act on ``tensordict``'s observation; writes the :attr:`out_keys` in place and returns it."""
         obs = tensordict.get(keys.OBSERVATION)
         probs_fn = self.policy.prepared(None, float(self.policy.epsilon))
         give = self.incentive.prepared() if self.incentive is not None else None

@@ -153,6 +153,7 @@ class PreparedMLP:
         self.out_features = weights[-1].shape[-1]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``[*P, *E, N, in] -> [*P, *E, N, out]`` with the prepared weights (as :func:`agent_mlp`)."""
         h, extra_shape = to_blocks(x, self.param_shape)
         h = block_forward(h, self.weights, self.biases, self.activation)
         return from_blocks(h, self.param_shape, self.n_agents, extra_shape)
@@ -237,15 +238,19 @@ class AgentMLP(nn.Module):
 
     @property
     def n_param_dims(self) -> int:
+        """``len(param_shape)``: how many leading dims of every parameter are seed dims."""
         return len(self.param_shape)
 
     def weights(self) -> list[torch.Tensor]:
+        """The weight of every layer, first layer first, each ``[*P, N, in_l, out_l]``."""
         return [getattr(self, f"weight{l}") for l in range(self.n_layers)]
 
     def biases(self) -> list[torch.Tensor | None]:
+        """The bias of every layer, each ``[*P, N, out_l]``, or ``None`` for a layer without one."""
         return [getattr(self, f"bias{l}") for l in range(self.n_layers)]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``[*P, *E, N, in] -> [*P, *E, N, out]``: every (seed, agent) MLP on its own inputs."""
         return agent_mlp(x, self.weights(), self.biases(), self.n_param_dims, self.activation)
 
     def split(self, params: Sequence[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor | None]]:
@@ -258,6 +263,7 @@ class AgentMLP(nn.Module):
         return weights, biases
 
     def extra_repr(self) -> str:
+        """The sizes, agents and parameter batch shape, for the module's repr."""
         return (
             f"in={self.in_features}, hidden={self.hidden}, out={self.out_features}, "
             f"n_agents={self.n_agents}, param_shape={self.param_shape}, out_bias={self.out_bias}"
