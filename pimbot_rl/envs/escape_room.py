@@ -68,6 +68,7 @@ class EscapeRoomCore(GameCore):
         self.obs_dim = rules.escape_room_obs_dim(n_agents)
 
     def initial_state(self, batch_shape, device, generator) -> State:
+        """Every agent at the start (or, with ``randomize``, at a position drawn from ``generator``)."""
         shape = (*batch_shape, self.n_agents)
         if self.randomize:
             position = torch.randint(0, rules.N_POSITIONS, shape, generator=generator, device=device)
@@ -80,9 +81,11 @@ class EscapeRoomCore(GameCore):
         }
 
     def observe(self, state: State) -> torch.Tensor:
+        """``[*B, N, 4N - 1]``: the positions and the totals given (see the module docstring)."""
         return rules.escape_room_observation(state["position"], state["total_given"])
 
     def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor):
+        """One step of the rules (moves, door, rewards); the incentives sent add to ``total_given``."""
         out = rules.escape_room_step(state["position"], action, self.min_at_lever)
         new_state = {
             "position": out.position,
@@ -94,6 +97,7 @@ class EscapeRoomCore(GameCore):
 
     @staticmethod
     def extras_of(state: State, door_open: torch.Tensor) -> dict:
+        """The extra outputs of ``state``: positions, totals given and ``door_open``."""
         # every step creates new state tensors, so the extras can alias them without copies
         return {
             keys.POSITION: state["position"],
@@ -102,6 +106,7 @@ class EscapeRoomCore(GameCore):
         }
 
     def extra_specs(self) -> dict:
+        """Specs of the positions, the totals given and ``door_open``."""
         n = self.n_agents
         return {
             keys.POSITION: Categorical(rules.N_POSITIONS, shape=(n,), dtype=torch.int64),
@@ -110,6 +115,7 @@ class EscapeRoomCore(GameCore):
         }
 
     def initial_extras(self, state: State) -> dict:
+        """The extras of a fresh state, with the door closed."""
         door = torch.zeros(state["t"].shape, dtype=torch.bool, device=state["t"].device)
         return self.extras_of(state, door)
 

@@ -57,24 +57,29 @@ class IPDCore(GameCore):
         self.max_steps = _check_int("max_steps", max_steps, 1)
 
     def initial_state(self, batch_shape, device, generator) -> State:
+        """Every game in the initial memory-1 state (no previous round)."""
         return {
             "state": torch.full(batch_shape, rules.IPD_INITIAL_STATE, dtype=torch.int64, device=device),
             "t": torch.zeros(batch_shape, dtype=torch.int64, device=device),
         }
 
     def observe(self, state: State) -> torch.Tensor:
+        """``[*B, 2, 5]`` one-hot of the memory-1 state, the same for both agents."""
         return rules.ipd_observation(state["state"], self.n_agents)
 
     def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor):
+        """Play one round: payoffs of the joint action, which becomes the new state; never terminates."""
         reward, new = rules.ipd_step(action)
         new_state = {"state": new, "t": state["t"] + 1}
         terminated = torch.zeros(new.shape, dtype=torch.bool, device=new.device)
         return new_state, StepOutput(reward, terminated, {keys.IPD_STATE: new.unsqueeze(-1)})
 
     def extra_specs(self) -> dict:
+        """Spec of ``ipd_state``, the memory-1 state."""
         return {keys.IPD_STATE: Categorical(rules.IPD_N_STATES, shape=(1,), dtype=torch.int64)}
 
     def initial_extras(self, state: State) -> dict:
+        """``ipd_state`` of a fresh state."""
         return {keys.IPD_STATE: state["state"].unsqueeze(-1).clone()}
 
 

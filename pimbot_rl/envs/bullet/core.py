@@ -228,6 +228,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
 
     # -------------------------------------------------------------- extras
     def extra_specs(self) -> dict:
+        """The abstract room's extra specs plus the robots' energy, distance and ``blocked``."""
         n = self.n_agents
         return {
             **super().extra_specs(),
@@ -237,6 +238,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         }
 
     def initial_extras(self, state: State) -> dict:
+        """The abstract room's initial extras plus zero energy, distance and ``blocked``."""
         extras = super().initial_extras(state)
         zeros = torch.zeros((*state["t"].shape, self.n_agents, 1), device=state["t"].device)
         extras[keys.ENERGY] = zeros

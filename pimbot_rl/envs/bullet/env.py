@@ -49,6 +49,7 @@ class BulletEscapeRoomEnv(EscapeRoomEnv):
         return self.core.render(room, width, height)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
+        """Disconnect the pybullet client, then close the env as TorchRL does."""
         self.core.close()
         super().close(raise_if_closed=raise_if_closed)
 
