@@ -1,4 +1,4 @@
-"""Objectives (TorchRL ``LossModule``\\ s): LIO and the independent policy-gradient baseline.
+"""Objectives (TorchRL ``LossModule`` subclasses): LIO and the independent policy-gradient baseline.
 
 ``pg`` (PGLoss, the policy-gradient part) <- ``lio`` (LIOLoss, which adds incentives and the
 lookahead of ``lookahead``) <- ``updates`` (the incentive optimisers); ``functional`` holds the

@@ -89,8 +89,9 @@ def reduce_episodes(x: torch.Tensor, n_param_dims: int, n_trailing: int) -> torc
 
 
 def n_episodes(shape: Sequence[int], n_param_dims: int, n_trailing: int = 0) -> int:
-    """Episodes per parameter slice of a ``[*P, *E, T, *trailing]`` shape: ``Π E``, the divisor
-    of :func:`reduce_episodes`.
+    """Episodes per parameter slice of a ``[*P, *E, T, *trailing]`` shape: ``Π E``.
+
+    This is the divisor of :func:`reduce_episodes`.
 
     Examples:
         >>> n_episodes((4, 3, 5, 2), n_param_dims=1, n_trailing=1)  # 4 seeds, 3 episodes of 5 steps, 2 agents

@@ -125,8 +125,9 @@ class LIOLoss(PGLoss):
 
     @dataclass
     class _AcceptedKeys(PGLoss._AcceptedKeys):
-        """Keys read by :class:`LIOLoss` (those of :class:`PGLoss`, read inside ``pre`` and
-        ``post``, and the following); change them with :meth:`set_keys`.
+        """Keys read by :class:`LIOLoss`; change them with :meth:`set_keys`.
+
+        Those of :class:`PGLoss`, read inside ``pre`` and ``post``, and the following.
 
         Attributes:
             pre: sub-tensordict holding τ (collected with θ). Defaults to ``"pre"``.
@@ -230,9 +231,10 @@ class LIOLoss(PGLoss):
 
     # ----------------------------------------------------------- incentives
     def _incentives(self, td: TensorDictBase, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Incentives sent on ``td`` ``[*B, T, N, N]``, recomputed from η on the recorded
-        (executed) joint action, then the gift step of the shared act step
-        (:mod:`pimbot_rl.transforms.act`) replayed on them."""
+        """Incentives sent on ``td`` ``[*B, T, N, N]``, recomputed from η on the executed joint action.
+
+        The gift step of the shared act step (:mod:`pimbot_rl.transforms.act`) is then replayed on them.
+        """
         inc = self.incentive_net.functional(self.incentive_net.parameter_list(), obs, action)
         if not self.act_transforms:
             return inc
@@ -273,8 +275,11 @@ class LIOLoss(PGLoss):
         return self._inner_objective(params, obs, action, learning_reward[0], valid, scale, self.n_param_dims)
 
     def objective(self, td: TensorDictBase, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
-        """Per-agent inner objective ``[*P, N]``: J on the learning reward (extrinsic + incentives
-        received, recomputed from η), every learn-time transform applied; graph to θ and η."""
+        """Per-agent inner objective ``[*P, N]``, with graph to θ and η.
+
+        J on the learning reward (extrinsic + incentives received, recomputed from η), every
+        learn-time transform applied.
+        """
         obs, action, reward, valid = self._read(td)
         params = self.policy_net.parameter_list() if params is None else params
         return self._actual_objective(params, obs, action, reward, valid, self._incentives(td, obs, action))

@@ -101,8 +101,11 @@ class PGLoss(LossModule):
 
     # ------------------------------------------------------------------ data
     def _read(self, td: TensorDictBase):
-        """``(obs, action, reward, valid)`` of a rollout: ``reward`` ``[*B, T, N]`` in the
-        observation dtype, ``valid`` ``[*B, T]`` bool (the ``valid`` key, else the first episode)."""
+        """``(obs, action, reward, valid)`` of a rollout.
+
+        ``reward`` is ``[*B, T, N]`` in the observation dtype, ``valid`` ``[*B, T]`` bool (the
+        ``valid`` key, else the first episode).
+        """
         k = self.tensor_keys
         obs = td.get(k.observation)
         action = td.get(k.action)
@@ -168,5 +171,6 @@ class PGLoss(LossModule):
         return self._inner_objective(params, obs, action, reward, valid, scale, self.n_param_dims)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``loss_actor`` (``-Σ`` of :meth:`objective`) and the diagnostic ``objective_mean``."""
         j = self.objective(tensordict)
         return TensorDict({"loss_actor": -j.sum(), "objective_mean": j.detach().mean()}, batch_size=[])

@@ -183,8 +183,11 @@ class IncentiveUpdater:
         return out
 
     def state_dict(self) -> dict[str, Any]:
-        """Optimiser states. In ``own`` mode the layout of earlier checkpoints
-        (``opt_incentive`` / ``opt_cost`` single states) is kept."""
+        """Optimiser states.
+
+        In ``own`` mode the layout of earlier checkpoints (``opt_incentive`` / ``opt_cost`` single
+        states) is kept.
+        """
         if self.rule == "own":
             return {
                 "opt_incentive": self.opt_incentive[0].state_dict(),
@@ -196,6 +199,7 @@ class IncentiveUpdater:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load the states :meth:`state_dict` saved; a wrong number of states raises ``ValueError``."""
         inc, cost = state["opt_incentive"], state["opt_cost"]
         if self.rule == "own":
             inc, cost = [inc], ([] if cost is None else [cost])
