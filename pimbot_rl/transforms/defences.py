@@ -100,6 +100,7 @@ class IncentiveSanityBound(AgentTransform):
         self.register_buffer("n_seen", torch.tensor(0, dtype=torch.int64))
 
     def transform_tensor(self, key, value, data):
+        """Clip (or zero) the protected receivers' incentives outside ``[low, high]``."""
         protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
         if self.mode == "clip":
             bounded = value.clamp(self.low, self.high)
@@ -109,6 +110,7 @@ class IncentiveSanityBound(AgentTransform):
         return torch.where(protect, bounded, value)
 
     def update(self, batch: TensorDictBase) -> None:
+        """Count the batch's protected entries (into ``n_seen``) and those out of bounds (``n_flagged``)."""
         inc = batch.get(self.in_keys[0], None)
         if inc is None:
             return
@@ -127,7 +129,7 @@ class IncentiveSanityBound(AgentTransform):
 
 
 class ActionContrastTrust(AgentTransform):
-    """Keep only the part of each sender's incentive that depends on the receiver's action.
+    r"""Keep only the part of each sender's incentive that depends on the receiver's action.
 
     An incentive is meant to make the receiver prefer some actions over others. For every
     (sender i, receiver j) pair and every action a of j, the defence keeps online exponential
@@ -135,7 +137,7 @@ class ActionContrastTrust(AgentTransform):
     (variance). It then lets the receiver learn from
 
     .. math::
-        r'_{ij} = w_{ij} \\cdot (r_{ij} - b_{ij}), \\quad b_{ij} = \\frac{1}{|A_j|}\\sum_{a \\in A_j} m[i,j,a]
+        r'_{ij} = w_{ij} \cdot (r_{ij} - b_{ij}), \quad b_{ij} = \frac{1}{|A_j|}\sum_{a \in A_j} m[i,j,a]
 
     where ``b`` is the action-independent part ("what i gives me whatever I do") and
     ``w ∈ [0, 1]`` a trust gate from the share of i's incentive variance explained by j's
@@ -214,6 +216,7 @@ class ActionContrastTrust(AgentTransform):
         self.action_count = torch.zeros(shape, device=device)
 
     def update(self, batch: TensorDictBase) -> None:
+        """Update the per-action means ``m``, variances ``v`` and counts with the batch's valid steps."""
         inc = batch.get(self.in_keys[0]).detach()  # [*P, *E, T, N, N]
         action = batch.get(keys.ACTION)  # [*P, *E, T, N]
         p = self.n_param_dims
@@ -266,6 +269,7 @@ class ActionContrastTrust(AgentTransform):
         return torch.where(self.count >= self.warmup, b, torch.zeros_like(b))
 
     def transform_tensor(self, key, value, data):
+        """``w · (r - b)`` for the protected receivers (unchanged before any :meth:`update`)."""
         if self.mean.numel() == 0:
             return value  # no statistics yet: nothing to judge the senders by
         # value: [*lead, *P, *M, N, N]; "_lead_dims" says how many leading (copy) dims there are

@@ -64,6 +64,7 @@ class PartialCommunication(AgentTransform):
         super().__init__(agent, in_keys=in_keys, out_keys=out_keys)
 
     def transform_tensor(self, key, value, data):
+        """Zero what k receives: its entry of a ``[*B, N, 1]`` tensor, else column k of ``[*B, N, N]``."""
         if value.shape[-1] == 1:  # per-agent received [*B, N, 1]
             return value.masked_fill(agent_entry(value, self.agent, -2), 0.0)
         check_agent(self.agent, value.shape[-1])
@@ -109,6 +110,7 @@ class FakeIncentive(AgentTransform):
         self.register_buffer("value", torch.tensor(value))
 
     def transform_tensor(self, key, value, data):
+        """Set what k sends every other agent (row k, diagonal excluded) to ``value``."""
         row = agent_row(value, self.agent)
         return value.masked_fill(row, float(self.value))
 
@@ -165,6 +167,7 @@ class BypassPolicy(AgentTransform):
         return self
 
     def transform_tensor(self, key, value, data):
+        """Set k's entry of the ``[*B, N]`` joint action to :attr:`action`."""
         if self.action is None:
             raise ValueError(
                 f"{type(self).__name__}(agent={self.agent}) does not know the game's stay action: "
@@ -214,6 +217,7 @@ class ReversePolicy(AgentTransform):
         self.flip_entropy = bool(flip_entropy)
 
     def transform_tensor(self, key, value, data):
+        """Negate k's entry of a ``[*B, N, 1]`` tensor, else column k (what k receives) of ``[*B, N, N]``."""
         if value.shape[-1] == 1:  # per-agent [*B, N, 1]: reward or objective scale
             return torch.where(agent_entry(value, self.agent, -2), -value, value)
         check_agent(self.agent, value.shape[-1])
@@ -275,6 +279,7 @@ class ScaledIncentive(AgentTransform):
         self.up, self.down = float(up), float(down)
 
     def transform_tensor(self, key, value, data):
+        """Scale what k sends j by ``up`` if j's action serves k, else by ``down``."""
         action = data[keys.ACTION]  # [*B, N]: the recipients' actions
         serving = torch.zeros_like(action, dtype=torch.bool)
         for a in self.serving_actions:
@@ -350,6 +355,7 @@ class RandomIncentive(AgentTransform):
         self.per_seed = False
 
     def set_seed(self, seed: int | None) -> int | None:
+        """Restart the private stream from ``seed`` (``None`` keeps it); returns ``seed``."""
         if seed is not None:
             self.seed = int(seed)
             self.streams = SeedStreams([self.seed])
@@ -357,6 +363,7 @@ class RandomIncentive(AgentTransform):
         return seed
 
     def set_seeds(self, seeds: Sequence[int]) -> None:
+        """One fresh stream per seed; the data's leading dim is then the seed dim."""
         self.seed = int(seeds[0])
         self.streams = SeedStreams([int(s) for s in seeds])
         self.per_seed = True
@@ -372,11 +379,13 @@ class RandomIncentive(AgentTransform):
         return self.streams.uniform(shape[1:], dtype)
 
     def transform_tensor(self, key, value, data):
+        """Replace row k (diagonal excluded) with uniform draws in ``[low, high]``."""
         u = self._uniform(value.shape, value.dtype)
         noise = (self.low + (self.high - self.low) * u).to(value.device)
         return torch.where(agent_row(value, self.agent), noise, value)
 
     def replay(self, data: dict, recorded: torch.Tensor | None) -> dict:
+        """Put the recorded (sent) row k back in place of a new draw; ``recorded`` is required."""
         if recorded is None:
             raise ValueError("RandomIncentive.replay needs the recorded incentives")
         out = dict(data)
@@ -461,14 +470,17 @@ class ToggleBypass(BypassPolicy):
         self.register_buffer("episode", torch.tensor(0, dtype=torch.int64))
 
     def set_episode(self, episode: int) -> None:
+        """Record the current training episode, which decides the phase."""
         self.episode.fill_(int(episode))
 
     @property
     def bypassing(self) -> bool:
+        """Whether the current episode falls in a bypassed period."""
         phase = (int(self.episode) // self.period) % 2 == 0
         return phase if self.start_bypassed else not phase
 
     def transform_tensor(self, key, value, data):
+        """As :class:`BypassPolicy` in a bypassed period, the action unchanged otherwise."""
         return super().transform_tensor(key, value, data) if self.bypassing else value
 
     def _repr_params(self):
