@@ -72,6 +72,7 @@ class SeedStreams:
 
     @property
     def n_streams(self) -> int:
+        """The number of streams, one per seed."""
         return len(self.seeds)
 
     def _index(self, n: int) -> torch.Tensor:
@@ -108,9 +109,11 @@ class SeedStreams:
         return (h >> 8).to(torch.float32) * (1.0 / 16777216.0)
 
     def state_dict(self) -> dict:
+        """The seeds and the draw counter, all a checkpoint needs to continue the streams."""
         return {"seeds": list(self.seeds), "counter": int(self.counter)}
 
     def load_state_dict(self, state: dict) -> None:
+        """Continue from a :meth:`state_dict`; seeds other than this object's raise ``ValueError``."""
         if list(state["seeds"]) != self.seeds:
             raise ValueError(f"checkpoint seeds {state['seeds']} differ from this run's seeds {self.seeds}")
         self.counter = int(state["counter"])

@@ -197,11 +197,13 @@ class TrainConfig:
 
     @property
     def seed_list(self) -> list[int]:
+        """The run's seeds: ``seeds`` if given, else ``seed, seed + 1, ..., seed + n_seeds - 1``."""
         if self.seeds is not None:
             return [int(s) for s in self.seeds]
         return [self.seed + i for i in range(self.n_seeds)]
 
     def to_dict(self) -> dict[str, Any]:
+        """The config as nested plain dicts (:func:`dataclasses.asdict`)."""
         return dataclasses.asdict(self)
 
     # ------------------------------------------- does another config change the run?
@@ -223,8 +225,10 @@ class TrainConfig:
         return d
 
     def learning_differences(self, other: TrainConfig) -> list[str]:
-        """Flattened names of the fields in which ``other`` learns something else than this
-        config (empty: a checkpoint of one can be resumed by the other)."""
+        """Flattened names of the fields in which ``other`` learns something else than this config.
+
+        Empty: a checkpoint of one can be resumed by the other.
+        """
         return config_differences(other.learning_signature(), self.learning_signature())
 
     def run_differences(self, other: TrainConfig | dict[str, Any]) -> list[str]:
@@ -388,8 +392,9 @@ class TrainConfig:
 def config_differences(
     a: dict[str, Any], b: dict[str, Any], ignore: tuple[str, ...] = RUN_ONLY_FIELDS
 ) -> list[str]:
-    """Sorted flattened names (``algorithm.lr_actor``) whose values differ between two config
-    dicts, leaving out the fields named in ``ignore`` (by default the run-only ones).
+    """Sorted flattened names (``algorithm.lr_actor``) whose values differ between two config dicts.
+
+    The fields named in ``ignore`` (by default the run-only ones) are left out.
 
     Examples:
         >>> config_differences({"env": {"n_agents": 2}, "threads": 1}, {"env": {"n_agents": 3}, "threads": 4})
