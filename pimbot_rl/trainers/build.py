@@ -39,6 +39,7 @@ class Learner:
 
 
 def build_core(cfg: TrainConfig) -> GameCore:
+    """The game core of ``cfg.env``; a kind or option the registry refuses raises ``ConfigError``."""
     e = cfg.env
     try:
         return make_core(e.kind, **e.registry_kwargs())
@@ -114,8 +115,11 @@ def build_learner(cfg: TrainConfig, device: torch.device) -> Learner:
 
 
 def build_callbacks(cfg: TrainConfig, extra: Sequence[Callback] = ()) -> list[Callback]:
-    """The loggers first (they log an evaluation before ``extra`` sees it, and close after every
-    ``on_train_end``), then ``extra``, the evaluation video and the progress bar."""
+    """The callbacks ``cfg`` asks for, with ``extra``, in the order they run.
+
+    The loggers come first (they log an evaluation before ``extra`` sees it, and close after
+    every ``on_train_end``), then ``extra``, the evaluation video and the progress bar.
+    """
     callbacks: list[Callback] = [LoggerCallback(cfg.logger)] if cfg.logger else []
     callbacks += list(extra)
     if cfg.eval_video:

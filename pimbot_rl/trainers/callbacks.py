@@ -38,17 +38,20 @@ class Callback:
     :meth:`on_setup` opened. Callbacks run in the order of ``Trainer.callbacks``.
     """
 
-    def on_setup(self, trainer: Trainer) -> None: ...
+    def on_setup(self, trainer: Trainer) -> None:
+        """Once, when the run directory is ready and before the first iteration."""
 
-    def on_iteration_end(self, trainer: Trainer, losses: dict[str, float] | None) -> None: ...
+    def on_iteration_end(self, trainer: Trainer, losses: dict[str, float] | None) -> None:
+        """After every iteration, with the losses it returned."""
 
-    def on_evaluation_end(
-        self, trainer: Trainer, metrics: dict[str, torch.Tensor], rows: list[dict]
-    ) -> None: ...
+    def on_evaluation_end(self, trainer: Trainer, metrics: dict[str, torch.Tensor], rows: list[dict]) -> None:
+        """After an evaluation, with its per-seed ``metrics`` and the ``eval.csv`` ``rows`` it wrote."""
 
-    def on_train_end(self, trainer: Trainer) -> None: ...
+    def on_train_end(self, trainer: Trainer) -> None:
+        """When training stopped normally (done or interrupted), not after a failure."""
 
-    def on_close(self, trainer: Trainer) -> None: ...
+    def on_close(self, trainer: Trainer) -> None:
+        """Last, whatever happened: release what :meth:`on_setup` opened."""
 
 
 def run_name(trainer: Trainer) -> str:
@@ -70,6 +73,7 @@ class LoggerCallback(Callback):
         self.loggers: list[Any] = []
 
     def on_setup(self, trainer: Trainer) -> None:
+        """Start every logger of :attr:`kinds` and give it the flattened config."""
         cfg, run_dir = trainer.cfg, trainer.run_dir
         name = run_name(trainer)
         self.loggers = []
@@ -103,6 +107,7 @@ class LoggerCallback(Callback):
                 pass
 
     def on_evaluation_end(self, trainer: Trainer, metrics, rows) -> None:
+        """Log the evaluation's seed means as ``eval/<column>`` at the current episode."""
         for lg in self.loggers:
             try:
                 lg.log_metrics({f"eval/{k}": v for k, v in trainer.last_eval.items()}, step=trainer.episode)
@@ -111,6 +116,7 @@ class LoggerCallback(Callback):
                 self.loggers.remove(lg)
 
     def on_close(self, trainer: Trainer) -> None:
+        """Finish the loggers that have a run to finish (wandb)."""
         for lg in self.loggers:
             finish = getattr(getattr(lg, "experiment", None), "finish", None)
             if callable(finish):
@@ -130,6 +136,7 @@ class ProgressBar(Callback):
         self.bar = None
 
     def on_setup(self, trainer: Trainer) -> None:
+        """Open the bar at the run's current episode."""
         from tqdm import tqdm
 
         cfg = trainer.cfg
@@ -145,11 +152,13 @@ class ProgressBar(Callback):
         )
 
     def on_iteration_end(self, trainer: Trainer, losses) -> None:
+        """Advance the bar to the current episode."""
         self.bar.update(trainer.episode - self._shown)
         self._shown = trainer.episode
         self._postfix(trainer)
 
     def on_evaluation_end(self, trainer: Trainer, metrics, rows) -> None:
+        """Show the new evaluation's success rate and collective return."""
         self._postfix(trainer)
 
     def _postfix(self, trainer: Trainer) -> None:
@@ -162,6 +171,7 @@ class ProgressBar(Callback):
         )
 
     def on_close(self, trainer: Trainer) -> None:
+        """Close the bar."""
         if self.bar is not None:
             self.bar.close()
             self.bar = None
@@ -215,6 +225,7 @@ class EvalVideoCallback(Callback):
         self.path: Path | None = None
 
     def on_train_end(self, trainer: Trainer) -> None:
+        """Record the GIF (robot rooms only; other rooms are skipped with a log line)."""
         if trainer.cfg.env.kind != "bullet_escape_room":
             log.info("eval_video: only robot rooms can be filmed; skipping for %s", trainer.cfg.env.kind)
             return

@@ -70,6 +70,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
@@ -266,6 +267,7 @@ class RunLock:
         self._fd: int | None = None
 
     def acquire(self) -> RunLock:
+        """Take the lock, or raise :class:`RunLockedError`, and write this pid in the file; returns ``self``."""
         import fcntl
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -291,6 +293,7 @@ class RunLock:
         return self
 
     def release(self) -> None:
+        """Drop the lock (nothing if it is not held)."""
         if self._fd is not None:
             os.close(self._fd)  # closing drops the flock
             self._fd = None
@@ -335,8 +338,10 @@ def write_status(run_dir: str | os.PathLike, **fields: Any) -> None:
 
 
 def run_metadata(seeds: list[int]) -> dict[str, Any]:
-    """Provenance of a run: git commit of the code, package versions, seeds, host, command, and,
-    in a Ray task (``hydra/launcher=ray``), the id of the Ray node that ran it (``ray_node_id``)."""
+    """Provenance of a run: git commit of the code, package versions, seeds, host, command.
+
+    In a Ray task (``hydra/launcher=ray``) it adds the id of the Ray node that ran it (``ray_node_id``).
+    """
     import platform
     import sys
     from importlib import metadata
@@ -386,6 +391,7 @@ def _ray_node() -> dict[str, Any]:
 
 
 def read_status(run_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """The run's ``status.json`` as a dict; ``None`` if it is missing or not valid JSON."""
     path = Path(run_dir) / "status.json"
     try:
         return json.loads(path.read_text(encoding="utf-8"))

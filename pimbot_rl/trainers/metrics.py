@@ -74,8 +74,11 @@ def metric_columns(game: str, n_agents: int, extras: Sequence[str] = ()) -> list
 
 
 def reported_extras(core: Any) -> tuple[list[str], list[Any]]:
-    """The :data:`EXTRA_METRICS` that ``core`` outputs: their names (in column order) and their
-    keys (in the core's order), which are all a rollout has to record of the core's extras."""
+    """The :data:`EXTRA_METRICS` that ``core`` outputs: their names and their keys.
+
+    Names are in column order, keys in the core's order; the keys are all a rollout has to
+    record of the core's extras.
+    """
     core_keys = list(core.extra_specs())
     leaf_names = [k[-1] if isinstance(k, tuple) else k for k in core_keys]
     names = [n for n in EXTRA_METRICS if n in leaf_names]

@@ -35,6 +35,7 @@ def nonfinite_error(
 
 
 def kept_checkpoint(trainer: Trainer) -> str:
+    """The end of a non-finite error message: which checkpoint, if any, is kept."""
     if trainer.last_checkpoint_episode is None:
         return "no checkpoint was written yet"
     return f"the last good checkpoint (episode {trainer.last_checkpoint_episode}) is kept"

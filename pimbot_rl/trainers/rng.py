@@ -1,5 +1,7 @@
-"""Re-export of :mod:`pimbot_rl.rng` (the per-seed random streams moved there, below the
-transforms that draw from them too)."""
+"""Re-export of :mod:`pimbot_rl.rng`.
+
+The per-seed random streams moved there, below the transforms that draw from them too.
+"""
 
 from __future__ import annotations
 

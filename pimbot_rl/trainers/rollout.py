@@ -57,6 +57,7 @@ def rollout(
             Those that rewrite the move run before the incentive function (which sees the
             executed joint action), the others after it.
         generator: torch generator for cores that randomise their start state.
+        device: where the state and the recorded tensors live.
         policy_params: act with these policy parameters instead of the module's own (θ̂).
         record_extras: which of the core's extra outputs to record (default: all).
         record_incentive: compute and record the incentives sent (``False`` skips the incentive

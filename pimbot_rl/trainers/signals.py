@@ -25,6 +25,7 @@ class StopSignals:
         self.signum = signum
 
     def install(self) -> None:
+        """Route SIGINT and SIGTERM to :attr:`signum` (outside the main thread: nothing)."""
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
                 self._previous[sig] = signal.signal(sig, self._handler)

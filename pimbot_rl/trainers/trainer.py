@@ -123,6 +123,7 @@ class Trainer:
 
     # --------------------------------------------------------------- state
     def epsilon(self) -> float:
+        """The exploration ε at the current episode (the config's linear decay, :func:`epsilon_at`)."""
         a = self.cfg.algorithm
         return epsilon_at(self.episode, a.epsilon_start, a.epsilon_end, a.epsilon_div)
 
