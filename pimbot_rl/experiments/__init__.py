@@ -1,5 +1,4 @@
-"""The experiment pipeline: one training job and sweeps of them, the paper grid, aggregation of
-runs, convergence, the report.
+"""The experiment pipeline: training jobs and sweeps, the paper grid, aggregation, the report.
 
 * :mod:`~pimbot_rl.experiments.task`: what one ``pimbot-rl train`` job does (``train_task``),
   and what a multirun job does with its run directory;

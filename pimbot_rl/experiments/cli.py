@@ -1,5 +1,6 @@
-"""The helpers of ``pimbot-rl reproduce | aggregate`` under their earlier module: a re-export,
-kept for users' imports.
+"""The helpers of ``pimbot-rl reproduce | aggregate`` under their earlier module.
+
+A re-export, kept for users' imports.
 
 The commands themselves are :mod:`pimbot_rl.cli.reproduce`, :mod:`pimbot_rl.cli.aggregate` and
 :mod:`pimbot_rl.cli.evaluate`; what they call lives in :mod:`pimbot_rl.experiments.reproduce`

@@ -48,6 +48,7 @@ class Job:
     tags: dict[str, str] = field(default_factory=dict)
 
     def run_dir(self, root: Path) -> Path:
+        """The job's run directory under the grid's ``root``: ``root/runs/NAME``."""
         return root / "runs" / self.name
 
 
@@ -57,16 +58,22 @@ DEFAULT_ALGORITHM = "lio_reference"  # the learner that reproduces the published
 
 
 def job_suffix(algorithm: str) -> str:
-    """What a learner adds to the job (run directory) names: nothing for ``lio``, the runs of
-    every other learner get ``__<algorithm>``, so two learners never share a run directory."""
+    """What a learner adds to the job (run directory) names.
+
+    Nothing for ``lio``; the runs of every other learner get ``__<algorithm>``, so two learners
+    never share a run directory.
+    """
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
     return "" if algorithm == "lio" else f"__{algorithm}"
 
 
 def incentive_update_of(algorithm: str) -> str:
-    """The ``algorithm.incentive_update`` that the preset ``algorithm`` sets (``own`` unless it
-    or a preset it extends says otherwise): how the report recognises the preset's runs."""
+    """The ``algorithm.incentive_update`` that the preset ``algorithm`` sets.
+
+    It is ``own`` unless the preset or one it extends says otherwise; the report recognises the
+    preset's runs by it.
+    """
     path = CONFIG_DIR / "algorithm" / f"{algorithm}.yaml"
     try:
         cfg = yaml.safe_load(path.read_text()) or {}
@@ -81,8 +88,9 @@ def incentive_update_of(algorithm: str) -> str:
 
 
 def room_game(room: str):
-    """The :class:`~pimbot_rl.envs.games.Game` the env preset ``room`` (configs/env/ROOM.yaml)
-    plays, or None if there is no such preset (its jobs then fail as any unknown preset does).
+    """The :class:`~pimbot_rl.envs.games.Game` the env preset ``room`` (configs/env/ROOM.yaml) plays.
+
+    None if there is no such preset (its jobs then fail as any unknown preset does).
 
     Examples:
         >>> room_game("ipd").has_stay_action, room_game("er_4_3").name, room_game("er_9_9")
@@ -98,8 +106,10 @@ def room_game(room: str):
 
 
 def condition_overrides(room: str, condition: str, algorithm: str = DEFAULT_ALGORITHM) -> list[str]:
-    """Hydra overrides of one (room, condition) cell, as the official implementation runs it,
-    with the LIO learner ``algorithm`` (a preset of configs/algorithm/, see :data:`ALGORITHMS`)."""
+    """Hydra overrides of one (room, condition) cell, as the official implementation runs it.
+
+    The LIO learner is ``algorithm`` (a preset of configs/algorithm/, see :data:`ALGORITHMS`).
+    """
     job_suffix(algorithm)  # validates
     ov = [f"env={room}", f"algorithm={algorithm}", f"manipulation={condition}", "adversary=0"]
     game = room_game(room) if condition == "bypass_policy" else None
@@ -188,8 +198,11 @@ def paper_grid(
 
 
 def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
-    """True if ``run_dir`` holds this job's complete run (:meth:`TrainConfig.run_differences
-    <pimbot_rl.config.schema.TrainConfig.run_differences>`: only run-only fields may differ)."""
+    """True if ``run_dir`` holds this job's complete run.
+
+    Only run-only fields may differ (:meth:`TrainConfig.run_differences
+    <pimbot_rl.config.schema.TrainConfig.run_differences>`).
+    """
     from pimbot_rl.config.compose import compose_config
     from pimbot_rl.trainers.io import read_status
 
@@ -274,9 +287,11 @@ def _ordered(jobs: Sequence[Job]) -> list[Job]:
 
 
 def hydra_job_overrides(job: Job, root: Path) -> list[str]:
-    """The overrides of ``job`` as one multirun job: its run directory is the grid's
-    ``root/runs/NAME`` (also the job's Hydra output directory, so ``.hydra/`` and the job log
-    land next to ``eval.csv``)."""
+    """The overrides of ``job`` as one multirun job.
+
+    Its run directory is the grid's ``root/runs/NAME``, also the job's Hydra output directory,
+    so ``.hydra/`` and the job log land next to ``eval.csv``.
+    """
     return [*job.overrides, f"run_dir={job.run_dir(root)}", "threads=1", f"hydra.sweep.subdir={job.name}"]
 
 

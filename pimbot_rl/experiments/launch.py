@@ -55,8 +55,11 @@ class MissingLauncherError(RuntimeError):
 
 
 class JobLostError(SweepJobError):
-    """A launcher lost a job without a result (its worker or node died): reported like a failed
-    job (one line, exit 1), and re-launching resumes it from its checkpoint."""
+    """A launcher lost a job without a result (its worker or node died).
+
+    It is reported like a failed job (one line, exit 1), and re-launching resumes it from its
+    checkpoint.
+    """
 
     _pimbot_task = True  # a failure of the job, not a usage error of the command
 
@@ -72,6 +75,7 @@ def launcher_choice(argv: Sequence[str]) -> str | None:
 
 
 def launcher_available(name: str) -> bool:
+    """Whether the modules the launcher ``name`` needs (:data:`LAUNCHER_PLUGINS`) are installed."""
     modules = LAUNCHER_PLUGINS.get(name, ((), "", ""))[0]
     for module in modules:
         try:

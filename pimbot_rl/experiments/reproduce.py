@@ -30,9 +30,10 @@ def _git_commit() -> str:
 
 
 def portable_command(argv: Sequence[str] | str, prog: str = "pimbot-rl reproduce") -> str:
-    """The command line with every absolute path replaced by a placeholder (``OUT``,
-    ``REPORT_DIR``, ``EXTRA``, or ``PATH``), so that a committed report names no path of the
-    machine it ran on; relative paths are kept.
+    """The command line with every absolute path replaced by a placeholder.
+
+    The placeholders are ``OUT``, ``REPORT_DIR``, ``EXTRA`` or ``PATH``, so that a committed
+    report names no path of the machine it ran on; relative paths are kept.
 
     Examples:
         >>> portable_command(["--out", "/work/r", "--report-dir=docs/results", "--seeds", "30"])
@@ -64,8 +65,11 @@ def portable_command(argv: Sequence[str] | str, prog: str = "pimbot-rl reproduce
 
 
 def default_root(quick: bool, algorithm: str, seeds: int) -> Path:
-    """``runs/reproduce[-quick][-<algorithm>][-s<seeds>]``: the learner (unless ``lio``) and a
-    non-default seed count get their own root, so grids never overwrite each other's runs."""
+    """``runs/reproduce[-quick][-<algorithm>][-s<seeds>]``, the default root of the runs.
+
+    The learner (unless ``lio``) and a non-default seed count get their own root, so grids never
+    overwrite each other's runs.
+    """
     name = "reproduce-quick" if quick else "reproduce"
     if algorithm != "lio":
         name += f"-{algorithm}"

@@ -177,9 +177,11 @@ class SignTest:
 
     @property
     def n(self) -> int:
+        """The number of paired seeds (ties included)."""
         return self.sooner + self.later + self.ties
 
     def fmt(self) -> str:
+        """The comparison in words, as the report states it."""
         return (
             f"sooner in {self.sooner}/{self.n} paired seeds ({self.later} later, {self.ties} tied; "
             f"exact two-sided sign test p = {self.p_value:.3g})"

@@ -145,8 +145,11 @@ def default_run_dir_value() -> str:
 
 
 def job_container(cfg) -> dict[str, Any]:
-    """The resolved config of this job as a dict; in a multirun, ``run_dir`` defaults to the
-    job's Hydra output directory unless it was set explicitly."""
+    """The resolved config of this job as a dict.
+
+    In a multirun, ``run_dir`` defaults to the job's Hydra output directory unless it was set
+    explicitly.
+    """
     from omegaconf import OmegaConf
 
     container = OmegaConf.to_container(cfg, resolve=True)
@@ -169,8 +172,10 @@ def __getattr__(name: str) -> Any:
 
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
-    """Flattened fields that differ between two run configs (dicts, as written), ignoring the
-    run-only fields (:data:`pimbot_rl.config.schema.RUN_ONLY_FIELDS`)."""
+    """Flattened fields that differ between two run configs (dicts, as written).
+
+    The run-only fields (:data:`pimbot_rl.config.schema.RUN_ONLY_FIELDS`) are ignored.
+    """
     from pimbot_rl.config.schema import config_differences
 
     return config_differences(saved, wanted)
@@ -190,9 +195,11 @@ def _read_config(run_dir: Path) -> dict[str, Any] | None:
 
 
 def _read_status(run_dir: Path) -> dict[str, Any] | None:
-    """:func:`~pimbot_rl.trainers.io.read_status`, and None also for a ``status.json`` that
-    cannot be opened (a directory, no permission) or holds no mapping: the job then decides
-    from the config alone, it does not crash."""
+    """:func:`~pimbot_rl.trainers.io.read_status`, and None also for an unreadable ``status.json``.
+
+    That is one that cannot be opened (a directory, no permission) or holds no mapping: the job
+    then decides from the config alone, it does not crash.
+    """
     from pimbot_rl.trainers.io import read_status
 
     try:

@@ -49,8 +49,10 @@ def _rel(path: str | Path, root: str | Path) -> str:
 
 
 def grid_claims(root: str | Path, learner: str = "own") -> tuple[list[Claim], int]:
-    """The claims of the runs of ``learner`` (an ``algorithm.incentive_update``) under ``root``
-    and their number of seeds; ``([], 0)`` when there are none."""
+    """The claims of the runs of ``learner`` under ``root`` and their number of seeds.
+
+    ``learner`` is an ``algorithm.incentive_update``; ``([], 0)`` when there are no such runs.
+    """
     table, _ = collect(root)
     if table.empty:
         return [], 0
@@ -159,7 +161,8 @@ def build_report(
     Args:
         root: the runs' root (``reproduce --out``).
         report_dir: where REPORT.md and figures/ go.
-        title, preamble: the report's first lines.
+        title: the report's heading (its first line).
+        preamble: lines written under the heading, before the tables.
         learner: the ``algorithm.incentive_update`` (``own``, ``coupled``) whose runs the tables
             use; ``None``: every learner found, each in its own part (figures under
             ``figures/<learner>/`` when there are several).

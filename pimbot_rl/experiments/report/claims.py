@@ -59,6 +59,7 @@ class Claim:
     threshold inside the 95 % interval of the IQM over seeds"""
 
     def line(self) -> str:
+        """The claim as one Markdown list item: text, verdict, evidence."""
         mark = VERDICTS[self.supported] + (" (missing runs)" if self.supported is None else "")
         return f"- {self.text} — {mark}: {self.evidence}"
 

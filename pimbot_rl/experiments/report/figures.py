@@ -103,8 +103,11 @@ def _defences(plt, d: pd.DataFrame, defences: list[str], path: Path) -> Path:
 
 
 def make_figures(t: pd.DataFrame, fig_dir: Path) -> list[Path]:
-    """Write ``collective.png``, ``success.png``, ``per_agent.png`` (and ``defences.png`` when the
-    table has defended runs) under ``fig_dir``; return their paths."""
+    """Write the report's figures under ``fig_dir``; return their paths.
+
+    They are ``collective.png``, ``success.png``, ``per_agent.png`` and, when the table has
+    defended runs, ``defences.png``.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
