@@ -14,6 +14,7 @@ from pathlib import Path
 
 
 def cmd_aggregate(argv: Sequence[str]) -> None:
+    """``pimbot-rl aggregate SWEEP_DIR``: the table of its runs, the report, the failed or unfinished runs."""
     from pimbot_rl.experiments.aggregate import collect, problems, sweep_summary, swept_fields, write_table
     from pimbot_rl.experiments.report import build_report, final_per_seed
 

@@ -104,6 +104,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_reproduce(argv: Sequence[str]) -> None:
+    """``pimbot-rl reproduce``: run (or resume) the paper's grid, then write the report."""
     from pimbot_rl.experiments.grid import HYDRA_LAUNCHERS, paper_grid
 
     p = _parser()

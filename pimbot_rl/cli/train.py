@@ -18,6 +18,7 @@ from pimbot_rl.utils import EXIT_NONFINITE, fail, one_line
 
 
 def cmd_train(argv: Sequence[str]) -> None:
+    """``pimbot-rl train [OVERRIDES] [-m]``: one training run, or a Hydra multirun of them."""
     os.environ.setdefault("WANDB_MODE", "offline")
     _hydra_train(argv)
 
