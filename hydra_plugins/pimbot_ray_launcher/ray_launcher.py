@@ -20,6 +20,8 @@ from omegaconf import DictConfig
 
 @dataclass
 class RayLauncherConf:
+    """The options of ``hydra/launcher=ray`` (set as ``hydra.launcher.NAME=...``)."""
+
     _target_: str = "hydra_plugins.pimbot_ray_launcher.ray_launcher.RayLauncher"
     # the cluster: ray.init(address=...); "auto" finds one started on this machine with
     # `ray start`, "HOST:PORT" a head node's GCS; null: $RAY_ADDRESS, else a one-machine Ray
@@ -51,11 +53,13 @@ class RayLauncher(Launcher):
         self.task_function: Optional[TaskFunction] = None  # noqa: UP045
 
     def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig) -> None:
+        """Keep what Hydra hands the launcher before :meth:`launch`."""
         self.config = config
         self.hydra_context = hydra_context
         self.task_function = task_function
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
+        """Run every job as one Ray task; returns their results in job order."""
         from . import _core
 
         return _core.launch(self, job_overrides, initial_job_idx)
