@@ -4,38 +4,31 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _common import small_config
 
 from pimbot_rl.cli.evaluate import cmd_evaluate
-from pimbot_rl.trainers import AlgorithmConfig, EnvConfig, TrainConfig, Trainer
+from pimbot_rl.trainers import AlgorithmConfig, EnvConfig, Trainer
 from pimbot_rl.trainers.io import CheckpointError, load_checkpoint
 
 MANIPULATION = {"name": "random_incentive"}  # a transform with a state (its random stream)
 
 
-def _cfg(run_dir, **kw) -> TrainConfig:
-    base = dict(
-        n_seeds=2,
-        episodes=6,
-        eval_every=3,
-        n_eval=2,
-        progress=False,
-        logger=[],
-        manipulation=MANIPULATION,
-        run_dir=str(run_dir),
-    )
-    return TrainConfig(**{**base, **kw})
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): 6 episodes, evaluated every 3, no logger, random incentives."""
+    return dict(episodes=6, eval_every=3, logger=[], manipulation=MANIPULATION)
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(tmp_path_factory, run_fields):
     run_dir = tmp_path_factory.mktemp("trained") / "run"
-    tr = Trainer(_cfg(run_dir))
+    tr = Trainer(small_config(run_dir, **run_fields))
     tr.train()
     return tr
 
 
-def test_load_weights_gives_the_trained_weights_transforms_and_episode(trained, tmp_path):
-    fresh = Trainer(_cfg(tmp_path / "fresh", n_eval=5))  # evaluation settings may differ
+def test_load_weights_gives_the_trained_weights_transforms_and_episode(trained, make_cfg):
+    fresh = Trainer(make_cfg("fresh", n_eval=5))  # evaluation settings may differ
     assert not torch.equal(fresh.policy.parameter_list()[0], trained.policy.parameter_list()[0])
     saved = fresh.load_weights(trained.run_dir)  # a run directory: its checkpoint.pt
     assert saved.run_dir == str(trained.run_dir) and fresh.episode == trained.episode == 6
@@ -49,8 +42,8 @@ def test_load_weights_gives_the_trained_weights_transforms_and_episode(trained, 
     assert fresh.evaluate()["success_rate"].shape == (2,)
 
 
-def test_load_weights_into_another_env_of_the_same_game(trained, tmp_path):
-    longer = Trainer(_cfg(tmp_path / "t", env=EnvConfig(max_steps=8)))
+def test_load_weights_into_another_env_of_the_same_game(trained, make_cfg):
+    longer = Trainer(make_cfg("t", env=EnvConfig(max_steps=8)))
     longer.load_weights(load_checkpoint(trained.run_dir / "checkpoint.pt"))
     assert torch.equal(longer.policy.parameter_list()[-1], trained.policy.parameter_list()[-1])
 
@@ -66,8 +59,8 @@ def test_load_weights_into_another_env_of_the_same_game(trained, tmp_path):
         (dict(manipulation={"name": "none"}), "manipulation"),
     ],
 )
-def test_a_checkpoint_of_another_model_is_refused_naming_the_difference(trained, tmp_path, change, problem):
-    other = Trainer(_cfg(tmp_path / "o", **change))
+def test_a_checkpoint_of_another_model_is_refused_naming_the_difference(trained, make_cfg, change, problem):
+    other = Trainer(make_cfg("o", **change))
     before = [p.clone() for p in other.policy.parameter_list()]
     with pytest.raises(
         CheckpointError, match=rf"checkpoint\.pt holds the weights of another model: .*{problem}"
@@ -76,8 +69,8 @@ def test_a_checkpoint_of_another_model_is_refused_naming_the_difference(trained,
     assert all(torch.equal(a, b) for a, b in zip(before, other.policy.parameter_list()))
 
 
-def test_without_transforms_only_the_networks_must_match(trained, tmp_path):
-    other = Trainer(_cfg(tmp_path / "o", manipulation={"name": "none"}))
+def test_without_transforms_only_the_networks_must_match(trained, make_cfg):
+    other = Trainer(make_cfg("o", manipulation={"name": "none"}))
     other.load_weights(trained.run_dir, transforms=False)
     assert torch.equal(other.policy.parameter_list()[0], trained.policy.parameter_list()[0])
 
@@ -91,24 +84,24 @@ def test_without_transforms_only_the_networks_must_match(trained, tmp_path):
         (lambda s: s.__setitem__("transforms", []), "transform states do not match"),
     ],
 )
-def test_a_damaged_checkpoint_is_refused(trained, tmp_path, damage, problem):
+def test_a_damaged_checkpoint_is_refused(trained, make_cfg, damage, problem):
     state = load_checkpoint(trained.run_dir / "checkpoint.pt")
     damage(state)
     with pytest.raises(CheckpointError, match=f"^my checkpoint.*{problem}"):
-        Trainer(_cfg(tmp_path / "d")).load_weights(state, source="my checkpoint")
+        Trainer(make_cfg("d")).load_weights(state, source="my checkpoint")
 
 
-def test_a_file_that_is_no_checkpoint_is_refused_unread(tmp_path):
+def test_a_file_that_is_no_checkpoint_is_refused_unread(tmp_path, make_cfg):
     bad = tmp_path / "checkpoint.pt"
     bad.write_bytes(b"\x80\x04 not a checkpoint")
     with pytest.raises(CheckpointError, match="not a torch checkpoint archive"):
-        Trainer(_cfg(tmp_path / "d")).load_weights(bad)
+        Trainer(make_cfg("d")).load_weights(bad)
 
 
-def test_evaluate_refuses_the_checkpoint_of_another_run(trained, tmp_path, capsys):
+def test_evaluate_refuses_the_checkpoint_of_another_run(trained, make_cfg, capsys):
     cmd_evaluate([str(trained.run_dir), "n_eval=2"])
     assert "trained 6 episodes on er_2_1" in capsys.readouterr().out
-    other = Trainer(_cfg(tmp_path / "other", seed=4))
+    other = Trainer(make_cfg("other", seed=4))
     other.train()
     with pytest.raises(
         SystemExit, match=r"pimbot-rl: error: .*checkpoint\.pt holds the weights of another model: seeds"

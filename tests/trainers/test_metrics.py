@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import pandas as pd
 import pytest
-import torch
-from tensordict import TensorDict
+from _common import escape_room_episode, hand_made_episode, ipd_episode
 
-from pimbot_rl.trainers import EnvConfig, TrainConfig, Trainer, episode_metrics, metric_columns
+from pimbot_rl.trainers import EnvConfig, episode_metrics, metric_columns
 
 #: eval.csv's columns before the received-by-action ones were added (2 agents)
 OLD_ER_COLUMNS = [
@@ -25,31 +24,8 @@ OLD_ER_COLUMNS = [
 ]
 
 
-def _episode(actions, rewards, incentive, terminated_at):
-    """A batch [1 seed, 1 episode, T]; incentive[t][giver][recipient]."""
-    t = len(actions)
-    valid = torch.tensor([[[s <= terminated_at for s in range(t)]]])
-    term = torch.zeros(1, 1, t, 1, dtype=torch.bool)
-    if terminated_at < t:
-        term[0, 0, terminated_at] = True
-    n = len(actions[0])
-    data = {
-        ("agents", "action"): torch.tensor([[actions]]),
-        ("agents", "observation"): torch.zeros(1, 1, t, n, 4 * n - 1),
-        "valid": valid,
-        ("next", "agents", "reward"): torch.tensor([[rewards]], dtype=torch.float32).unsqueeze(-1),
-        ("next", "terminated"): term,
-    }
-    if incentive is not None:
-        data[("agents", "incentive")] = torch.tensor([[incentive]], dtype=torch.float32)
-    return TensorDict(data, batch_size=[1, 1, t])
-
-
 def test_escape_room_received_is_split_by_the_receivers_action_at_that_step():
-    # step 0: agent 0 -> door, agent 1 -> start, 0 pays 1 0.5; step 1: 0 at door, 1 -> lever,
-    # 0 pays 1 1.5, 1 pays 0 0.2 (door opens: the episode ends); step 2 lies after the end
-    inc = [[[0.0, 0.5], [0.0, 0.0]], [[0.0, 1.5], [0.2, 0.0]], [[0.0, 9.0], [9.0, 0.0]]]
-    td = _episode([[2, 1], [2, 0], [0, 0]], [[-1.0, 0.0], [10.0, -1.0], [5.0, 5.0]], inc, terminated_at=1)
+    td = escape_room_episode()  # the door opens at step 1; step 2 lies after the end
     m = episode_metrics(td, "escape_room")
     assert m["received_0_door"].item() == pytest.approx(0.2)
     assert m["received_0_lever"].item() == 0.0 and m["received_0_start"].item() == 0.0
@@ -62,13 +38,7 @@ def test_escape_room_received_is_split_by_the_receivers_action_at_that_step():
 
 
 def test_ipd_received_by_action_is_per_round_like_received():
-    # agent 0 pays agent 1 one unit every round; agent 1 cooperates in rounds 0 and 3, defects in 1, 2
-    td = _episode(
-        [[0, 0], [0, 1], [1, 1], [0, 0]],
-        [[-1.0, -1.0], [-3.0, 0.0], [-2.0, -2.0], [-1.0, -1.0]],
-        [[[0.0, 1.0], [0.0, 0.0]]] * 4,
-        terminated_at=99,
-    )
+    td = ipd_episode()  # agent 1 cooperates in rounds 0 and 3, defects in 1, 2; gets 1 each round
     m = episode_metrics(td, "ipd")
     assert m["received_1_coop"].item() == pytest.approx(2.0 / 4)
     assert m["received_1_defect"].item() == pytest.approx(2.0 / 4)
@@ -79,7 +49,7 @@ def test_ipd_received_by_action_is_per_round_like_received():
 
 
 def test_received_by_action_is_zero_without_incentives():
-    td = _episode([[2, 1], [2, 0]], [[-1.0, 0.0], [10.0, -1.0]], None, terminated_at=1)
+    td = hand_made_episode([[2, 1], [2, 0]], [[-1.0, 0.0], [10.0, -1.0]], None, terminated_at=1)
     m = episode_metrics(td, "escape_room")
     assert all(m[f"received_{i}_{a}"].item() == 0.0 for i in (0, 1) for a in ("lever", "start", "door"))
 
@@ -101,18 +71,10 @@ def test_metric_columns_append_the_new_columns_after_the_old_ones():
     assert robot.index("distance_1") < robot.index("received_0_lever")  # extras stay before them
 
 
-def test_eval_csv_holds_the_received_by_action_columns(tmp_path):
-    cfg = TrainConfig(
-        n_seeds=2,
-        episodes=40,
-        eval_every=20,
-        n_eval=4,
-        progress=False,
-        run_dir=str(tmp_path / "er"),
-        env=EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2),
+def test_eval_csv_holds_the_received_by_action_columns(train_run):
+    df = train_run(
+        "er", episodes=40, eval_every=20, n_eval=4, env=EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2)
     )
-    Trainer(cfg).train()
-    df = pd.read_csv(tmp_path / "er" / "eval.csv")
     assert list(df.columns) == metric_columns("escape_room", 3)
     for i in range(3):
         split = df[[f"received_{i}_{a}" for a in ("lever", "start", "door")]].sum(axis=1)

@@ -14,7 +14,6 @@ import itertools
 import pandas as pd
 import pytest
 
-from pimbot_rl.trainers import TrainConfig, Trainer
 from pimbot_rl.transforms import DEFENCES, MANIPULATIONS
 
 EPISODES = 100
@@ -24,20 +23,18 @@ DEFENCE_KWARGS = {"contrast_trust": {"warmup": 5}}
 PAIRS = list(itertools.product(MANIPULATIONS, DEFENCES))
 
 
-def _run(tmp_path, name: str, seeds: list[int], manipulation: str, defence: str) -> pd.DataFrame:
-    cfg = TrainConfig(
-        seeds=seeds,
-        episodes=EPISODES,
-        eval_every=50,
-        n_eval=4,
-        checkpoint_every=EPISODES,
-        progress=False,
-        run_dir=str(tmp_path / name),
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): evaluated every 50 episodes, checkpointed at the end."""
+    return dict(episodes=EPISODES, eval_every=50, n_eval=4, checkpoint_every=EPISODES)
+
+
+def _transforms(manipulation: str, defence: str) -> dict:
+    """The config's ``manipulation`` and ``defence`` for a registry pair, with the settings above."""
+    return dict(
         manipulation={"name": manipulation, **MANIPULATION_KWARGS.get(manipulation, {})},
         defence={"name": defence, **DEFENCE_KWARGS.get(defence, {})},
     )
-    Trainer(cfg).train()
-    return pd.read_csv(tmp_path / name / "eval.csv")
 
 
 def test_every_registry_pair_has_a_case():
@@ -47,11 +44,11 @@ def test_every_registry_pair_has_a_case():
 
 
 @pytest.mark.parametrize(("manipulation", "defence"), PAIRS, ids=[f"{m}-{d}" for m, d in PAIRS])
-def test_seed_runs_the_same_alone_or_in_a_batch(tmp_path, manipulation, defence):
+def test_seed_runs_the_same_alone_or_in_a_batch(train_run, manipulation, defence):
     """Regression (issue 12): under ``random_incentive`` seed 4 alone and inside [3, 4, 5] differed
     by up to 1.47 in return (one generator, seeded with seeds[0], drew the whole batch)."""
-    alone = _run(tmp_path, "alone", [4], manipulation, defence)
-    together = _run(tmp_path, "together", [3, 4, 5], manipulation, defence)
+    alone = train_run("alone", seeds=[4], **_transforms(manipulation, defence))
+    together = train_run("together", seeds=[3, 4, 5], **_transforms(manipulation, defence))
     row = together[together.seed == 4].reset_index(drop=True)
     assert len(alone) == EPISODES // 50
     pd.testing.assert_frame_equal(row, alone, check_exact=False, rtol=1e-5)

@@ -7,7 +7,7 @@ import math
 import pandas as pd
 import pytest
 import torch
-from tensordict import TensorDict
+from _common import escape_room_episode, ipd_episode, small_config
 
 from pimbot_rl.trainers import (
     AlgorithmConfig,
@@ -23,18 +23,10 @@ from pimbot_rl.trainers.rng import SeedStreams, sample_categorical
 from pimbot_rl.trainers.trainer import RunDirExistsError
 
 
-def _cfg(tmp_path, name="run", **kw) -> TrainConfig:
-    base = dict(
-        n_seeds=2,
-        episodes=60,
-        eval_every=20,
-        n_eval=4,
-        checkpoint_every=20,
-        progress=False,
-        run_dir=str(tmp_path / name),
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): 60 episodes, evaluated and checkpointed every 20."""
+    return dict(episodes=60, eval_every=20, n_eval=4, checkpoint_every=20)
 
 
 def test_epsilon_schedule_is_linear_then_constant():
@@ -45,33 +37,8 @@ def test_epsilon_schedule_is_linear_then_constant():
     assert epsilon_at(2500, 1.0, 0.01, 5000) == pytest.approx(0.505)
 
 
-def _episode(actions, rewards, incentive, terminated_at, n_steps):
-    """Hand-made Escape Room batch [1 seed, 1 episode, T]."""
-    t = len(actions)
-    valid = torch.tensor([[[s <= terminated_at for s in range(t)]]])
-    term = torch.zeros(1, 1, t, 1, dtype=torch.bool)
-    if terminated_at < t:
-        term[0, 0, terminated_at] = True
-    n = len(actions[0])
-    return TensorDict(
-        {
-            ("agents", "action"): torch.tensor([[actions]]),
-            ("agents", "incentive"): torch.tensor([[incentive]], dtype=torch.float32),
-            ("agents", "observation"): torch.zeros(1, 1, t, n, 4 * n - 1),
-            "valid": valid,
-            ("next", "agents", "reward"): torch.tensor([[rewards]], dtype=torch.float32).unsqueeze(-1),
-            ("next", "terminated"): term,
-        },
-        batch_size=[1, 1, t],
-    )
-
-
 def test_escape_room_metrics_on_a_hand_made_episode():
-    # step 0: agent 0 -> door (-1), agent 1 stays (0); step 1: 0 stays at door, 1 -> lever: door opens
-    inc = [[[0.0, 0.5], [0.0, 0.0]], [[0.0, 1.5], [0.2, 0.0]], [[0.0, 9.0], [9.0, 0.0]]]
-    td = _episode(
-        [[2, 1], [2, 0], [0, 0]], [[-1.0, 0.0], [10.0, -1.0], [5.0, 5.0]], inc, terminated_at=1, n_steps=3
-    )
+    td = escape_room_episode()  # the door opens at step 1; step 2 lies after the end
     m = episode_metrics(td, "escape_room")
     assert m["return_0"].item() == 9.0 and m["return_1"].item() == -1.0  # step 2 is after termination
     assert m["collective_return"].item() == 8.0
@@ -83,13 +50,7 @@ def test_escape_room_metrics_on_a_hand_made_episode():
 
 
 def test_ipd_metrics_are_per_round():
-    td = _episode(
-        [[0, 0], [0, 1], [1, 1], [0, 0]],
-        [[-1.0, -1.0], [-3.0, 0.0], [-2.0, -2.0], [-1.0, -1.0]],
-        [[[0.0, 1.0], [0.0, 0.0]]] * 4,
-        terminated_at=99,
-        n_steps=4,
-    )
+    td = ipd_episode()
     m = episode_metrics(td, "ipd")
     assert m["return_0"].item() == pytest.approx(-7.0 / 4) and m["return_1"].item() == pytest.approx(-1.0)
     assert m["coop_0"].item() == pytest.approx(0.75) and m["coop_1"].item() == pytest.approx(0.5)
@@ -107,9 +68,9 @@ def test_seed_streams_are_independent_of_the_batch():
     assert torch.allclose(counts / 20000.0, probs[0], atol=0.02)
 
 
-def test_seed_runs_the_same_alone_or_in_a_batch(tmp_path):
-    together = Trainer(_cfg(tmp_path, "together", seeds=[3, 4, 5])).train()
-    alone = Trainer(_cfg(tmp_path, "alone", seeds=[4])).train()
+def test_seed_runs_the_same_alone_or_in_a_batch(tmp_path, make_cfg):
+    together = Trainer(make_cfg("together", seeds=[3, 4, 5])).train()
+    alone = Trainer(make_cfg("alone", seeds=[4])).train()
     df_t = pd.read_csv(tmp_path / "together" / "eval.csv")
     df_a = pd.read_csv(tmp_path / "alone" / "eval.csv")
     row_t = df_t[df_t.seed == 4].reset_index(drop=True)
@@ -117,8 +78,8 @@ def test_seed_runs_the_same_alone_or_in_a_batch(tmp_path):
     assert together["episode"] == alone["episode"] == 60
 
 
-def test_eval_csv_has_the_contract_columns(tmp_path):
-    Trainer(_cfg(tmp_path, "er", env=EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2))).train()
+def test_eval_csv_has_the_contract_columns(tmp_path, make_cfg):
+    Trainer(make_cfg("er", env=EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2))).train()
     df = pd.read_csv(tmp_path / "er" / "eval.csv")
     for col in ["episode", "seed", "collective_return", "success_rate", "steps"]:
         assert col in df.columns
@@ -126,17 +87,17 @@ def test_eval_csv_has_the_contract_columns(tmp_path):
         for col in ["return", "total_return", "given", "received", "lever", "door"]:
             assert f"{col}_{i}" in df.columns
     assert sorted(df.episode.unique()) == [20, 40, 60] and sorted(df.seed.unique()) == [0, 1]
-    Trainer(_cfg(tmp_path, "ipd", env=EnvConfig(name="ipd", kind="ipd"), eval_every=30)).train()
+    Trainer(make_cfg("ipd", env=EnvConfig(name="ipd", kind="ipd"), eval_every=30)).train()
     df = pd.read_csv(tmp_path / "ipd" / "eval.csv")
     assert {"coop_0", "coop_1"} <= set(df.columns)
     assert (tmp_path / "ipd" / "config.yaml").exists()
 
 
-def test_resume_continues_bit_identically(tmp_path):
-    full = Trainer(_cfg(tmp_path, "full", episodes=80)).train()
-    part = _cfg(tmp_path, "part", episodes=40)
+def test_resume_continues_bit_identically(tmp_path, make_cfg):
+    full = Trainer(make_cfg("full", episodes=80)).train()
+    part = make_cfg("part", episodes=40)
     Trainer(part).train()
-    resumed = _cfg(tmp_path, "part", episodes=80, resume=True)
+    resumed = make_cfg("part", episodes=80, resume=True)
     Trainer(resumed).train()
     a = (tmp_path / "full" / "eval.csv").read_text()
     b = (tmp_path / "part" / "eval.csv").read_text()
@@ -150,11 +111,11 @@ def test_resume_continues_bit_identically(tmp_path):
     assert full["episode"] == 80
 
 
-def test_checkpoint_round_trip_and_safety(tmp_path):
-    tr = Trainer(_cfg(tmp_path, "ck", episodes=20))
+def test_checkpoint_round_trip_and_safety(tmp_path, make_cfg):
+    tr = Trainer(make_cfg("ck", episodes=20))
     tr.train()
     state = load_checkpoint(tmp_path / "ck" / "checkpoint.pt")
-    other = Trainer(_cfg(tmp_path, "ck2", episodes=20))
+    other = Trainer(make_cfg("ck2", episodes=20))
     other.load_state_dict(state)
     for a, b in zip(tr.policy.parameter_list(), other.policy.parameter_list()):
         assert torch.equal(a, b)
@@ -167,18 +128,18 @@ def test_checkpoint_round_trip_and_safety(tmp_path):
     truncated.write_bytes((tmp_path / "ck" / "checkpoint.pt").read_bytes()[:200])
     with pytest.raises(CheckpointError, match="trunc.pt"):
         load_checkpoint(truncated)
-    mismatch = Trainer(_cfg(tmp_path, "ck3", episodes=20, algorithm=AlgorithmConfig(lr_actor=0.5)))
+    mismatch = Trainer(make_cfg("ck3", episodes=20, algorithm=AlgorithmConfig(lr_actor=0.5)))
     with pytest.raises(CheckpointError, match="different configuration"):
         mismatch.load_state_dict(state)
 
 
-def test_existing_run_dir_is_never_overwritten_silently(tmp_path):
-    Trainer(_cfg(tmp_path, "x", episodes=20)).train()
+def test_existing_run_dir_is_never_overwritten_silently(tmp_path, make_cfg):
+    Trainer(make_cfg("x", episodes=20)).train()
     before = (tmp_path / "x" / "eval.csv").read_text()
     with pytest.raises(RunDirExistsError, match="resume=true"):
-        Trainer(_cfg(tmp_path, "x", episodes=20)).train()
+        Trainer(make_cfg("x", episodes=20)).train()
     assert (tmp_path / "x" / "eval.csv").read_text() == before
-    Trainer(_cfg(tmp_path, "x", episodes=20, overwrite=True)).train()
+    Trainer(make_cfg("x", episodes=20, overwrite=True)).train()
 
 
 @pytest.mark.parametrize(
@@ -193,9 +154,9 @@ def test_existing_run_dir_is_never_overwritten_silently(tmp_path):
         ("algorithm.gamma", dict(algorithm=AlgorithmConfig(gamma=math.nan))),
     ],
 )
-def test_invalid_config_names_the_field(tmp_path, field, kw):
+def test_invalid_config_names_the_field(make_cfg, field, kw):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
-        _cfg(tmp_path, **kw).validate()
+        make_cfg(**kw).validate()
 
 
 def test_unknown_config_field_is_an_error():
@@ -208,14 +169,13 @@ def test_lio_learns_escape_room_and_beats_pg(tmp_path):
     """End-to-end: collective return of LIO on ER(2,1) rises by a clear margin; PG's does not."""
     results = {}
     for name in ("lio", "pg"):
-        cfg = TrainConfig(
+        cfg = small_config(
+            tmp_path / name,
             algorithm=AlgorithmConfig(name=name, lr_actor=1e-3, epsilon_div=300),
             n_seeds=4,
             episodes=2500,
             eval_every=100,
             n_eval=20,
-            progress=False,
-            run_dir=str(tmp_path / name),
         )
         Trainer(cfg).train()
         g = pd.read_csv(tmp_path / name / "eval.csv").groupby("episode").collective_return.mean()
@@ -225,11 +185,11 @@ def test_lio_learns_escape_room_and_beats_pg(tmp_path):
     assert end > results["pg"][1] + 3.0, results
 
 
-def test_rollout_incentives_are_computed_on_the_executed_action(tmp_path):
+def test_rollout_incentives_are_computed_on_the_executed_action(make_cfg):
     """Regression: under bypass the incentives sent must follow the executed (not intended) joint action."""
     from pimbot_rl.trainers.rollout import rollout
 
-    tr = Trainer(_cfg(tmp_path, "bp", n_seeds=3, manipulation={"name": "bypass_policy"}))
+    tr = Trainer(make_cfg("bp", n_seeds=3, manipulation={"name": "bypass_policy"}))
     td = rollout(
         tr.core, tr.policy, tr.incentive, (3, 4), tr.streams, epsilon=0.5, act_transforms=tr.act_transforms
     )
@@ -242,13 +202,13 @@ def test_rollout_incentives_are_computed_on_the_executed_action(tmp_path):
     torch.testing.assert_close(td["agents", "incentive"][valid], expected[valid])
 
 
-def test_video_policy_computes_incentives_on_the_executed_action(tmp_path):
+def test_video_policy_computes_incentives_on_the_executed_action(make_cfg):
     """Regression (issue 12): ``seed_policy`` (evaluation videos) computed the incentives before the
     bypass, on the intended joint action; it now runs the trainer's own act step."""
     from pimbot_rl.envs import EscapeRoomEnv
     from pimbot_rl.trainers.callbacks import seed_policy
 
-    tr = Trainer(_cfg(tmp_path, "video", n_seeds=2, manipulation={"name": "bypass_policy"}))
+    tr = Trainer(make_cfg("video", n_seeds=2, manipulation={"name": "bypass_policy"}))
     seed = 1
     policy = seed_policy(tr, seed, generator=torch.Generator().manual_seed(0))
     env = EscapeRoomEnv(2, 1)
