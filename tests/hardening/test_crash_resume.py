@@ -21,10 +21,11 @@ import time
 from pathlib import Path
 
 import pytest
+from _common import small_config
 from _hardening_common import assert_same_run
 
 from pimbot_rl.cli import compose_config
-from pimbot_rl.trainers import AlgorithmConfig, Callback, TrainConfig, Trainer
+from pimbot_rl.trainers import AlgorithmConfig, Callback, Trainer
 from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers.trainer import RunDirExistsError, TrainingInterrupted
 
@@ -32,25 +33,17 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 
 
-def _cfg(run_dir: Path, **kw) -> TrainConfig:
-    base = dict(
-        n_seeds=2,
-        episodes=40,
-        eval_every=5,
-        n_eval=3,
-        checkpoint_every=10,
-        progress=False,
-        run_dir=str(run_dir),
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): 40 episodes, evaluated every 5, checkpointed every 10."""
+    return dict(episodes=40, n_eval=3, checkpoint_every=10)
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> Path:
+def reference(tmp_path_factory, run_fields) -> Path:
     """An uninterrupted 40-episode run (LIO, ER(2,1), 2 seeds)."""
     d = tmp_path_factory.mktemp("ref") / "run"
-    Trainer(_cfg(d)).train()
+    Trainer(small_config(d, **run_fields)).train()
     return d
 
 
@@ -84,10 +77,12 @@ def _ckpt_episode(run_dir: Path) -> int:
 
 # --------------------------------------------------------------------------- in-process
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_cleanly_with_a_checkpoint_and_resumes_bit_identically(tmp_path, reference, sig):
+def test_signal_stops_cleanly_with_a_checkpoint_and_resumes_bit_identically(
+    tmp_path, make_cfg, reference, sig
+):
     d = tmp_path / "run"
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    tr = Trainer(_cfg(d), callbacks=[_At(23, lambda t: signal.raise_signal(sig))])
+    tr = Trainer(make_cfg(d), callbacks=[_At(23, lambda t: signal.raise_signal(sig))])
     with pytest.raises(TrainingInterrupted) as info:
         tr.train()
     assert info.value.signum == sig and info.value.checkpoint_saved
@@ -96,17 +91,17 @@ def test_signal_stops_cleanly_with_a_checkpoint_and_resumes_bit_identically(tmp_
     assert st["status"] == "interrupted" and st["episode"] == 23 and st["signal"] == sig.name
     assert _ckpt_episode(d) == 23  # the final checkpoint is at the stop, not at the last period
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers  # restored
-    Trainer(_cfg(d, resume=True)).train()
+    Trainer(make_cfg(d, resume=True)).train()
     assert _status(d)["status"] == "complete"
     assert_same_run(reference, d)
 
 
-def test_keyboard_interrupt_mid_iteration_never_saves_the_torn_state(tmp_path, reference):
+def test_keyboard_interrupt_mid_iteration_never_saves_the_torn_state(tmp_path, make_cfg, reference):
     """Bug (fixed): a KeyboardInterrupt raised inside an iteration (here after the incentive
     step, before θ ← θ̂) was followed by a checkpoint of that half-updated state, so the resumed
     run silently diverged from the uninterrupted one."""
     d = tmp_path / "run"
-    tr = Trainer(_cfg(d))
+    tr = Trainer(make_cfg(d))
     apply_update = tr.loss.apply_update
     calls = {"n": 0}
 
@@ -122,15 +117,15 @@ def test_keyboard_interrupt_mid_iteration_never_saves_the_torn_state(tmp_path, r
     assert not info.value.checkpoint_saved
     assert _status(d)["status"] == "interrupted"
     assert _ckpt_episode(d) == 20  # the last periodic checkpoint is kept
-    Trainer(_cfg(d, resume=True)).train()
+    Trainer(make_cfg(d, resume=True)).train()
     assert_same_run(reference, d)
 
 
-def test_crash_with_torn_and_extra_rows_recomputes_them_bit_identically(tmp_path, reference):
+def test_crash_with_torn_and_extra_rows_recomputes_them_bit_identically(tmp_path, make_cfg, reference):
     d = tmp_path / "run"
 
     with pytest.raises(_Crash):
-        Trainer(_cfg(d), callbacks=[_At(28, _crash)]).train()
+        Trainer(make_cfg(d), callbacks=[_At(28, _crash)]).train()
     assert _status(d)["status"] == "running"  # as a killed process leaves it
     assert _ckpt_episode(d) == 20
     text = (d / "eval.csv").read_text()
@@ -138,46 +133,46 @@ def test_crash_with_torn_and_extra_rows_recomputes_them_bit_identically(tmp_path
     with open(d / "eval.csv", "a") as f:
         f.write("30,0,1.5,0.2")  # ... and a torn one, as a kill in the middle of a write leaves it
     (d / ".checkpoint.pt.abc123.tmp").write_bytes(b"half a checkpoint")
-    Trainer(_cfg(d, resume=True)).train()
+    Trainer(make_cfg(d, resume=True)).train()
     assert not list(d.glob(".*.tmp"))  # the killed writer's temp file is cleaned up
     assert_same_run(reference, d)
 
 
-def test_resume_of_a_complete_run_changes_nothing(tmp_path, reference):
+def test_resume_of_a_complete_run_changes_nothing(tmp_path, make_cfg, reference):
     d = tmp_path / "run"
-    Trainer(_cfg(d)).train()
+    Trainer(make_cfg(d)).train()
     before = (d / "eval.csv").read_text()
-    Trainer(_cfg(d, resume=True)).train()
+    Trainer(make_cfg(d, resume=True)).train()
     assert (d / "eval.csv").read_text() == before
     assert_same_run(reference, d)
 
 
-def test_resume_without_checkpoint_never_discards_another_configurations_rows(tmp_path):
+def test_resume_without_checkpoint_never_discards_another_configurations_rows(tmp_path, make_cfg):
     d = tmp_path / "run"
     with pytest.raises(_Crash):
-        Trainer(_cfg(d), callbacks=[_At(7, _crash)]).train()
+        Trainer(make_cfg(d), callbacks=[_At(7, _crash)]).train()
     assert not (d / "checkpoint.pt").exists() and (d / "eval.csv").read_text().count("\n") == 3
     before = (d / "eval.csv").read_text()
-    other = _cfg(d, resume=True, algorithm=AlgorithmConfig(lr_actor=0.5))
+    other = make_cfg(d, resume=True, algorithm=AlgorithmConfig(lr_actor=0.5))
     with pytest.raises(RunDirExistsError, match="different configuration"):
         Trainer(other).train()
     assert (d / "eval.csv").read_text() == before
     # the same configuration restarts from scratch (the rows are recomputed identically)
-    Trainer(_cfg(d, resume=True)).train()
+    Trainer(make_cfg(d, resume=True)).train()
     assert (d / "eval.csv").read_text().startswith(before)
 
 
-def test_a_second_trainer_cannot_touch_a_live_run(tmp_path):
+def test_a_second_trainer_cannot_touch_a_live_run(tmp_path, make_cfg):
     d = tmp_path / "run"
-    Trainer(_cfg(d, episodes=10)).train()
+    Trainer(make_cfg(d, episodes=10)).train()
     before = {p.name: p.read_bytes() for p in d.iterdir() if p.is_file() and p.name != ".lock"}
     with rio.RunLock(d):  # another live process holds the run
         for kw in (dict(resume=True, episodes=20), dict(overwrite=True)):
             with pytest.raises(RunDirExistsError, match="in use by another training process"):
-                Trainer(_cfg(d, **kw)).train()
+                Trainer(make_cfg(d, **kw)).train()
     after = {p.name: p.read_bytes() for p in d.iterdir() if p.is_file() and p.name != ".lock"}
     assert after == before
-    Trainer(_cfg(d, resume=True, episodes=20)).train()  # the lock died with its holder
+    Trainer(make_cfg(d, resume=True, episodes=20)).train()  # the lock died with its holder
 
 
 def test_eval_csv_append_never_leaves_a_torn_row(tmp_path, monkeypatch):
@@ -225,10 +220,10 @@ def test_atomic_write_keeps_the_old_file_when_the_write_fails(tmp_path, monkeypa
         assert not list(tmp_path.glob(".*.tmp"))
 
 
-def test_status_tracks_the_run(tmp_path):
+def test_status_tracks_the_run(tmp_path, make_cfg):
     d = tmp_path / "run"
     seen = []
-    Trainer(_cfg(d, episodes=10), callbacks=[_At(5, lambda t: seen.append(_status(d)))]).train()
+    Trainer(make_cfg(d, episodes=10), callbacks=[_At(5, lambda t: seen.append(_status(d)))]).train()
     assert seen[0]["status"] == "running" and seen[0]["pid"] == os.getpid()
     st = _status(d)
     assert st["status"] == "complete" and st["episode"] == 10 and st["last_checkpoint_episode"] == 10

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from pimbot_rl import cli, keys
-from pimbot_rl.trainers import AlgorithmConfig, Callback, NonFiniteError, TrainConfig, Trainer
+from pimbot_rl.trainers import AlgorithmConfig, Callback, NonFiniteError, Trainer
 from pimbot_rl.trainers.io import load_checkpoint
 from pimbot_rl.transforms import registry
 from pimbot_rl.transforms._base import AgentTransform, agent_row
@@ -53,18 +53,10 @@ def nan_manipulation(monkeypatch):
     monkeypatch.setitem(registry.MANIPULATIONS, "nan_injector", NaNInjector)
 
 
-def _cfg(run_dir: Path, **kw) -> TrainConfig:
-    base = dict(
-        seeds=[5, 7],
-        episodes=40,
-        eval_every=5,
-        n_eval=3,
-        checkpoint_every=5,
-        progress=False,
-        run_dir=str(run_dir),
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): seeds [5, 7], 40 episodes, a checkpoint every 5."""
+    return dict(seeds=[5, 7], episodes=40, n_eval=3, checkpoint_every=5)
 
 
 def _status(run_dir: Path) -> dict:
@@ -74,10 +66,10 @@ def _status(run_dir: Path) -> dict:
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])
 @pytest.mark.parametrize("algorithm", ["lio", "pg"])
 def test_nonfinite_incentives_stop_the_run_with_the_last_good_checkpoint(
-    tmp_path, nan_manipulation, value, algorithm
+    tmp_path, make_cfg, nan_manipulation, value, algorithm
 ):
     d = tmp_path / "run"
-    cfg = _cfg(
+    cfg = make_cfg(
         d,
         algorithm=AlgorithmConfig(name=algorithm),
         manipulation={"name": "nan_injector", "start_episode": 17, "seed_index": 1, "value": value},
@@ -99,7 +91,7 @@ def test_nonfinite_incentives_stop_the_run_with_the_last_good_checkpoint(
     assert bool(torch.isfinite(torch.tensor(df.to_numpy(dtype=float))).all())
 
 
-def test_nonfinite_policy_parameters_are_never_checkpointed_nor_evaluated(tmp_path):
+def test_nonfinite_policy_parameters_are_never_checkpointed_nor_evaluated(tmp_path, make_cfg):
     """Bug (fixed): losses are checked, but an update can still leave parameters inf/NaN with a
     finite loss (a huge step); the periodic checkpoint right after saved that state, and a NaN
     policy still samples (always action 0), so its evaluation rows looked plausible."""
@@ -112,20 +104,20 @@ def test_nonfinite_policy_parameters_are_never_checkpointed_nor_evaluated(tmp_pa
 
     d = tmp_path / "run"
     with pytest.raises(NonFiniteError, match=r"policy parameters at episode 10 for seeds \[5\]"):
-        Trainer(_cfg(d), callbacks=[Poison()]).train()
+        Trainer(make_cfg(d), callbacks=[Poison()]).train()
     assert load_checkpoint(d / "checkpoint.pt")["episode"] == 5
     assert pd.read_csv(d / "eval.csv").episode.max() == 5
     assert _status(d)["status"] == "failed"
 
 
-def test_resume_after_a_failure_restarts_from_the_last_good_checkpoint(tmp_path, nan_manipulation):
+def test_resume_after_a_failure_restarts_from_the_last_good_checkpoint(tmp_path, make_cfg, nan_manipulation):
     d = tmp_path / "run"
-    bad = _cfg(d, manipulation={"name": "nan_injector", "start_episode": 12, "seed_index": 0})
+    bad = make_cfg(d, manipulation={"name": "nan_injector", "start_episode": 12, "seed_index": 0})
     with pytest.raises(NonFiniteError):
         Trainer(bad).train()
     # a resume of the same configuration fails again at the same place, reproducibly
     with pytest.raises(NonFiniteError, match="at episode 13"):
-        Trainer(_cfg(d, resume=True, manipulation=bad.manipulation)).train()
+        Trainer(make_cfg(d, resume=True, manipulation=bad.manipulation)).train()
     assert load_checkpoint(d / "checkpoint.pt")["episode"] == 10
 
 

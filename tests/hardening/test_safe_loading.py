@@ -15,9 +15,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from _common import small_config
 
 from pimbot_rl import cli
-from pimbot_rl.trainers import TrainConfig, Trainer
+from pimbot_rl.trainers import Trainer
 from pimbot_rl.trainers.io import CheckpointError, load_checkpoint, save_checkpoint
 
 PACKAGE = Path(__file__).resolve().parents[2] / "pimbot_rl"
@@ -38,24 +39,16 @@ def _no_chained_traceback(err: BaseException) -> bool:
     return err.__cause__ is None and (err.__context__ is None or err.__suppress_context__)
 
 
-def _cfg(run_dir: Path, **kw) -> TrainConfig:
-    base = dict(
-        n_seeds=2,
-        episodes=10,
-        eval_every=5,
-        n_eval=2,
-        checkpoint_every=5,
-        progress=False,
-        run_dir=str(run_dir),
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): 10 episodes, evaluated and checkpointed every 5."""
+    return dict(checkpoint_every=5)
 
 
 @pytest.fixture(scope="module")
-def good_checkpoint(tmp_path_factory) -> Path:
+def good_checkpoint(tmp_path_factory, run_fields) -> Path:
     d = tmp_path_factory.mktemp("good") / "run"
-    Trainer(_cfg(d)).train()
+    Trainer(small_config(d, **run_fields)).train()
     return d / "checkpoint.pt"
 
 
@@ -131,13 +124,13 @@ def test_damaged_and_foreign_files_are_clear_checkpoint_errors(tmp_path, good_ch
     assert load_checkpoint(good_checkpoint)["producer"] == "pimbot_rl"  # the good one still loads
 
 
-def test_a_bad_checkpoint_in_a_run_dir_stops_resume_cleanly(tmp_path, good_checkpoint, capsys):
+def test_a_bad_checkpoint_in_a_run_dir_stops_resume_cleanly(tmp_path, make_cfg, good_checkpoint, capsys):
     d = tmp_path / "run"
-    Trainer(_cfg(d)).train()
+    Trainer(make_cfg(d)).train()
     before = (d / "eval.csv").read_text()
     (d / "checkpoint.pt").write_bytes(good_checkpoint.read_bytes()[:300])
     with pytest.raises(CheckpointError, match="checkpoint.pt"):
-        Trainer(_cfg(d, resume=True, episodes=20)).train()
+        Trainer(make_cfg(d, resume=True, episodes=20)).train()
     assert (d / "eval.csv").read_text() == before  # nothing was touched
     # the CLI: one line, exit 2
     with pytest.raises(SystemExit) as info:
@@ -166,21 +159,23 @@ def _state(good_checkpoint: Path) -> dict:
         (lambda s: s["streams"].__setitem__("seeds", [9, 9]), "seeds"),
     ],
 )
-def test_a_pimbot_checkpoint_with_damaged_content_is_refused(tmp_path, good_checkpoint, damage, match):
+def test_a_pimbot_checkpoint_with_damaged_content_is_refused(
+    tmp_path, make_cfg, good_checkpoint, damage, match
+):
     state = _state(good_checkpoint)
     damage(state)
     path = tmp_path / "checkpoint.pt"
     save_checkpoint(path, {k: v for k, v in state.items() if k not in ("producer", "format")})
-    tr = Trainer(_cfg(tmp_path / "other"))
+    tr = Trainer(make_cfg("other"))
     with pytest.raises(CheckpointError, match=match):
         tr.load_state_dict(load_checkpoint(path), str(path))
 
 
-def test_a_nonfinite_state_is_never_saved(tmp_path):
+def test_a_nonfinite_state_is_never_saved(tmp_path, make_cfg):
     from pimbot_rl.trainers import NonFiniteError
 
     d = tmp_path / "run"
-    tr = Trainer(_cfg(d))
+    tr = Trainer(make_cfg(d))
     tr.train()
     good = (d / "checkpoint.pt").read_bytes()
     with torch.no_grad():
@@ -204,7 +199,7 @@ def test_yaml_is_only_read_with_safe_loaders():
     assert not offenders, offenders
 
 
-def test_yaml_config_with_python_tags_is_rejected(tmp_path):
+def test_yaml_config_with_python_tags_is_rejected(tmp_path, make_cfg):
     """A run's config.yaml is read back with ``yaml.safe_load``: python tags are refused."""
     import yaml
 
@@ -216,7 +211,7 @@ def test_yaml_config_with_python_tags_is_rejected(tmp_path):
     from pimbot_rl.trainers.trainer import RunDirExistsError
 
     with pytest.raises(RunDirExistsError, match="different configuration"):
-        Trainer(_cfg(d, resume=True)).train()
+        Trainer(make_cfg(d, resume=True)).train()
     assert not marker.exists()
     with pytest.raises(yaml.YAMLError):
         yaml.safe_load((d / "config.yaml").read_text())

@@ -109,10 +109,14 @@ def test_registry_checks_actions_and_agents_against_the_game(manipulation, defen
         build_transforms(manipulation, defence, **ER)
 
 
-def _train_cfg(**kw) -> TrainConfig:
-    base = dict(n_seeds=1, episodes=2, eval_every=1, n_eval=1, progress=False, run_dir="/nonexistent/never")
-    base.update(kw)
-    return TrainConfig(**base)
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's configs (tests/conftest.py): one seed, 2 episodes, evaluated after each."""
+    return dict(n_seeds=1, episodes=2, eval_every=1, n_eval=1)
+
+
+#: the run directory of configs that must fail before they write anything
+NOWHERE = "/nonexistent/never"
 
 
 CONFIG_CASES = [
@@ -155,9 +159,9 @@ CONFIG_CASES = [
 
 
 @pytest.mark.parametrize("field,kw", CONFIG_CASES, ids=[f"{f}-{i}" for i, (f, _) in enumerate(CONFIG_CASES)])
-def test_config_fields_are_validated_naming_the_field(field, kw):
+def test_config_fields_are_validated_naming_the_field(make_cfg, field, kw):
     with pytest.raises(ConfigError, match="^" + re.escape(field)):
-        _train_cfg(**kw).validate()
+        make_cfg(NOWHERE, **kw).validate()
 
 
 def test_config_from_dict_rejects_non_mappings():
@@ -181,8 +185,8 @@ def test_config_from_dict_rejects_non_mappings():
         (dict(env=EnvConfig(name="ipd", kind="ipd"), manipulation={"name": "bypass_policy"}), "stay"),
     ],
 )
-def test_trainer_turns_construction_errors_into_config_errors(kw, field):
+def test_trainer_turns_construction_errors_into_config_errors(make_cfg, kw, field):
     """Bug (fixed): an unknown ``env.options`` key was a raw TypeError from the env
     constructor, which the CLI did not catch (a traceback)."""
     with pytest.raises(ConfigError, match=field):
-        Trainer(_train_cfg(**kw))
+        Trainer(make_cfg(NOWHERE, **kw))

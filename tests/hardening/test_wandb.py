@@ -11,20 +11,13 @@ import pandas as pd
 import pytest
 from torchrl.record import loggers as trl_loggers
 
-from pimbot_rl.trainers import TrainConfig, Trainer
+from pimbot_rl.trainers import Trainer
 
 
-def _cfg(run_dir: Path) -> TrainConfig:
-    return TrainConfig(
-        n_seeds=2,
-        episodes=10,
-        eval_every=5,
-        n_eval=2,
-        checkpoint_every=5,
-        progress=False,
-        run_dir=str(run_dir),
-        logger=["csv", "wandb"],
-    )
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): checkpointed every 5, with the csv and wandb loggers."""
+    return dict(checkpoint_every=5, logger=["csv", "wandb"])
 
 
 def _assert_trained(run_dir: Path) -> None:
@@ -34,26 +27,26 @@ def _assert_trained(run_dir: Path) -> None:
     assert list((run_dir / "logs").rglob("*.csv")), "the csv logger stopped working too"
 
 
-def test_wandb_not_importable(tmp_path, monkeypatch, caplog):
+def test_wandb_not_importable(tmp_path, make_cfg, monkeypatch, caplog):
     monkeypatch.setitem(sys.modules, "wandb", None)  # `import wandb` raises ImportError
     monkeypatch.setattr("torchrl.record.loggers.wandb._has_wandb", True)  # (the module thinks it is there)
-    Trainer(_cfg(tmp_path / "run")).train()
+    Trainer(make_cfg()).train()
     _assert_trained(tmp_path / "run")
     assert "could not start the wandb logger" in caplog.text
 
 
-def test_wandb_init_raises(tmp_path, monkeypatch, caplog):
+def test_wandb_init_raises(tmp_path, make_cfg, monkeypatch, caplog):
     class Broken:
         def __init__(self, *a, **k):
             raise RuntimeError("wandb.init: network unreachable")
 
     monkeypatch.setattr(trl_loggers, "WandbLogger", Broken)
-    Trainer(_cfg(tmp_path / "run")).train()
+    Trainer(make_cfg()).train()
     _assert_trained(tmp_path / "run")
     assert "network unreachable" in caplog.text
 
 
-def test_wandb_logging_raises_mid_run(tmp_path, monkeypatch, caplog):
+def test_wandb_logging_raises_mid_run(tmp_path, make_cfg, monkeypatch, caplog):
     class Flaky:
         def __init__(self, *a, **k):
             self.calls = 0
@@ -66,12 +59,12 @@ def test_wandb_logging_raises_mid_run(tmp_path, monkeypatch, caplog):
             raise ConnectionError("lost the wandb service")
 
     monkeypatch.setattr(trl_loggers, "WandbLogger", Flaky)
-    Trainer(_cfg(tmp_path / "run")).train()
+    Trainer(make_cfg()).train()
     _assert_trained(tmp_path / "run")
     assert "disabling it" in caplog.text
 
 
-def test_wandb_defaults_to_offline_mode(tmp_path, monkeypatch):
+def test_wandb_defaults_to_offline_mode(make_cfg, monkeypatch):
     seen = {}
 
     class Recorder:
@@ -86,19 +79,19 @@ def test_wandb_defaults_to_offline_mode(tmp_path, monkeypatch):
 
     monkeypatch.delenv("WANDB_MODE", raising=False)
     monkeypatch.setattr(trl_loggers, "WandbLogger", Recorder)
-    Trainer(_cfg(tmp_path / "run")).train()
+    Trainer(make_cfg()).train()
     assert seen["mode"] == "offline" and seen["env_mode"] == "offline"
 
 
 @pytest.mark.slow
-def test_real_wandb_runs_offline_without_network(tmp_path, monkeypatch):
+def test_real_wandb_runs_offline_without_network(tmp_path, make_cfg, monkeypatch):
     """The installed wandb, for real, with the network made unusable: it must log offline."""
     pytest.importorskip("wandb")
     monkeypatch.delenv("WANDB_MODE", raising=False)
     for var in ("HTTP_PROXY", "HTTPS_PROXY", "http_proxy", "https_proxy"):
         monkeypatch.setenv(var, "http://127.0.0.1:9")  # a closed port: any network call fails fast
     monkeypatch.setenv("WANDB_API_KEY", "")
-    Trainer(_cfg(tmp_path / "run")).train()
+    Trainer(make_cfg()).train()
     _assert_trained(tmp_path / "run")
     offline = list((tmp_path / "run").rglob("offline-run-*"))
     assert offline, "wandb did not write an offline run"
