@@ -19,7 +19,7 @@ from pimbot_rl.envs import EscapeRoomEnv
 from pimbot_rl.modules import IncentiveNet, PolicyNet
 from pimbot_rl.objectives import IncentiveUpdater, LIOLoss
 from pimbot_rl.objectives import functional as F
-from pimbot_rl.trainers import AlgorithmConfig, ConfigError, EnvConfig, TrainConfig, Trainer
+from pimbot_rl.trainers import AlgorithmConfig, ConfigError, EnvConfig, TrainConfig
 
 S, E, T = 2, 2, 5
 
@@ -212,19 +212,10 @@ def test_tf_style_adam_is_torch_adam_with_a_bias_corrected_epsilon():
             assert torch.allclose(p, e, rtol=1e-9, atol=1e-12), t
 
 
-def _train(tmp_path, name, **kw) -> pd.DataFrame:
-    base = dict(
-        n_seeds=2,
-        episodes=200,
-        eval_every=50,
-        n_eval=4,
-        checkpoint_every=200,
-        progress=False,
-        run_dir=str(tmp_path / name),
-    )
-    base.update(kw)
-    Trainer(TrainConfig(**base)).train()
-    return pd.read_csv(tmp_path / name / "eval.csv")
+@pytest.fixture(scope="module")
+def run_fields():
+    """This module's runs (tests/conftest.py): 200 episodes, evaluated every 50, checkpointed at the end."""
+    return dict(episodes=200, eval_every=50, n_eval=4, checkpoint_every=200)
 
 
 @pytest.mark.parametrize("ipd", [False, True], ids=["ER21", "IPD"])
@@ -260,21 +251,21 @@ def test_own_and_coupled_are_the_same_update_with_two_agents(ipd):
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-13)
 
 
-def test_coupled_seed_runs_the_same_alone_or_in_a_batch(tmp_path):
+def test_coupled_seed_runs_the_same_alone_or_in_a_batch(train_run):
     env = EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2)
     algo = AlgorithmConfig(incentive_update="coupled", lookahead_mode="create_graph")
-    together = _train(tmp_path, "together", env=env, algorithm=algo, seeds=[3, 4, 5], n_seeds=3)
-    alone = _train(tmp_path, "alone", env=env, algorithm=algo, seeds=[4], n_seeds=1)
+    together = train_run("together", env=env, algorithm=algo, seeds=[3, 4, 5], n_seeds=3)
+    alone = train_run("alone", env=env, algorithm=algo, seeds=[4], n_seeds=1)
     row = together[together.seed == 4].reset_index(drop=True)
     pd.testing.assert_frame_equal(row, alone, check_exact=False, rtol=1e-5, atol=1e-6)
 
 
-def test_coupled_run_resumes_bit_identically(tmp_path):
+def test_coupled_run_resumes_bit_identically(train_run):
     env = EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2)
     algo = AlgorithmConfig(incentive_update="coupled", lookahead_mode="create_graph", adam_eps_style="tf")
-    full = _train(tmp_path, "full", env=env, algorithm=algo, checkpoint_every=100)
-    _train(tmp_path, "half", env=env, algorithm=algo, episodes=100, checkpoint_every=100)
-    resumed = _train(tmp_path, "half", env=env, algorithm=algo, checkpoint_every=100, resume=True)
+    full = train_run("full", env=env, algorithm=algo, checkpoint_every=100)
+    train_run("half", env=env, algorithm=algo, episodes=100, checkpoint_every=100)
+    resumed = train_run("half", env=env, algorithm=algo, checkpoint_every=100, resume=True)
     pd.testing.assert_frame_equal(full, resumed)
 
 
