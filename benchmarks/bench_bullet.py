@@ -27,7 +27,7 @@ from collections.abc import Callable
 import torch
 
 from pimbot_rl import keys
-from pimbot_rl.envs.bullet_room import BulletEscapeRoomEnv
+from pimbot_rl.envs.bullet import BulletEscapeRoomEnv
 
 
 class _Timer:

@@ -208,7 +208,7 @@ def sweep_summary(table: pd.DataFrame, group_by: Sequence[str], final_per_seed) 
     """Markdown rows: per group, the median over (run, seed) of the final success and return.
 
     ``final_per_seed`` maps one run's rows to its final metrics per seed
-    (:func:`pimbot_rl.experiments.report.final_per_seed`, which reads this module's tables).
+    (:func:`pimbot_rl.experiments.report.cells.final_per_seed`, which reads this module's tables).
     """
     header = [*group_by, "runs", "seeds", "final success (median)", "collective return (median)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
