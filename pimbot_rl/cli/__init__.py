@@ -82,7 +82,7 @@ def _command(name: str):
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """The ``pimbot-rl`` entry point: run the command ``argv[0]`` (default ``sys.argv[1:]``) on the rest."""
+    """The ``pimbot-rl`` entry point: ``argv`` (default ``sys.argv[1:]``) is a command and its arguments."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)

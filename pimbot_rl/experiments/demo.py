@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 
 def random_policy_returns(batch: int = 256) -> Iterator[tuple[object, list[float]]]:
-    """``(env, mean per-agent return of the first episode)`` under uniformly random actions.
+    """Yield ``(env, mean per-agent return of the first episode)`` under uniformly random actions.
 
     For each env (ER(2,1), ER(3,2), ER(4,2), ER(4,3), the IPD) with ``batch`` parallel episodes;
     the actions come from a fixed generator (seed 0) shared by the envs in this order.

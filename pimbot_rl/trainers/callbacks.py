@@ -225,7 +225,7 @@ class EvalVideoCallback(Callback):
         self.path: Path | None = None
 
     def on_train_end(self, trainer: Trainer) -> None:
-        """Record the GIF (robot rooms only; other rooms are skipped with a log line)."""
+        """Film the episode (robot rooms only; others are skipped with a log line) and log it to wandb."""
         if trainer.cfg.env.kind != "bullet_escape_room":
             log.info("eval_video: only robot rooms can be filmed; skipping for %s", trainer.cfg.env.kind)
             return
