@@ -18,6 +18,8 @@ from omegaconf import DictConfig
 
 @dataclass
 class PackedLauncherConf:
+    """The options of ``hydra/launcher=packed`` (``hydra.launcher.n_workers``, ``max_rows``)."""
+
     _target_: str = "hydra_plugins.pimbot_packed_launcher.packed_launcher.PackedLauncher"
     # packs trained at once, each a process with one torch thread; null: one per core
     n_workers: Optional[int] = None  # noqa: UP045
@@ -40,11 +42,13 @@ class PackedLauncher(Launcher):
         self.task_function: Optional[TaskFunction] = None  # noqa: UP045
 
     def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig) -> None:
+        """Keep what Hydra hands the launcher before the sweep."""
         self.config = config
         self.hydra_context = hydra_context
         self.task_function = task_function
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
+        """Run the jobs as packs; one ``JobReturn`` per job, in order."""
         from . import _core
 
         return _core.launch(self, job_overrides, initial_job_idx)

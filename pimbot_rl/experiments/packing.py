@@ -42,6 +42,7 @@ class Pack:
 
     @property
     def rows(self) -> int:
+        """Rows of the pack's batch (its jobs' seeds)."""
         return sum(len(c.seed_list) for c in self.cfgs)
 
 
@@ -70,9 +71,12 @@ def _cost(cfgs: Sequence[Any]) -> float:
 
 
 def plan_packs(cfgs: Sequence[Any], max_rows: int = DEFAULT_MAX_ROWS, workers: int = 1) -> list[Pack]:
-    """Group ``cfgs`` into packs (longest first); each pack has at most ``max_rows`` rows
-    unless one job alone is larger. With fewer packs than ``workers``, the costliest packs are
-    halved (while they hold two jobs or more), so that no core idles."""
+    """Group ``cfgs`` into packs, the costliest first.
+
+    Each pack has at most ``max_rows`` rows unless one job alone is larger. With fewer packs
+    than ``workers``, the costliest packs are halved (while they hold two jobs or more), so
+    that no core idles.
+    """
     from pimbot_rl.trainers.packed import pack_key
 
     groups: dict[tuple[str, int], list[Any]] = {}

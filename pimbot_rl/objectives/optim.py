@@ -107,8 +107,10 @@ class RowAdam(torch.optim.Optimizer):
         return None
 
     def load_state_dict(self, state_dict) -> None:  # type: ignore[override]
-        """Load an Adam state (this optimiser's or a ``torch.optim.Adam``'s of the same
-        parameters); the per-row learning rates stay this optimiser's own."""
+        """Load an Adam state (this optimiser's, or a ``torch.optim.Adam``'s of the same parameters).
+
+        The per-row learning rates stay this optimiser's own.
+        """
         lrs = [g["lr"] for g in self.param_groups]
         super().load_state_dict(state_dict)
         for g, lr in zip(self.param_groups, lrs):

@@ -146,10 +146,12 @@ class PackedJob:
 
     @property
     def rows(self) -> slice:
+        """The job's rows of the pack's batch."""
         return slice(self.start, self.stop)
 
     @property
     def episode(self) -> int:
+        """The pack's episode (every job of a pack is at the same one)."""
         return self.pack.episode
 
     def __repr__(self) -> str:

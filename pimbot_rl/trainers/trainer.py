@@ -94,8 +94,10 @@ class Trainer:
         transforms: tuple[list, list] | None,
         callbacks: Sequence[Callback],
     ) -> None:
-        """Build the learner of ``cfg`` for the rows ``seeds`` (with ``transforms`` instead of
-        the config's, for a packed trainer's groups)."""
+        """Build the learner of ``cfg`` for the rows ``seeds``.
+
+        ``transforms`` (act, learn) replace the config's, for a packed trainer's groups.
+        """
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         self.device = torch.device(cfg.device)
@@ -134,6 +136,7 @@ class Trainer:
 
     # --------------------------------------------------------------- state
     def epsilon(self) -> float:
+        """The exploration ε at the current episode (the config's linear decay, :func:`epsilon_at`)."""
         a = self.cfg.algorithm
         return epsilon_at(self.episode, a.epsilon_start, a.epsilon_end, a.epsilon_div)
 

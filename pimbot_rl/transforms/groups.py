@@ -144,12 +144,14 @@ class RowGroup(AgentTransform):
         return out
 
     def apply_to(self, data: dict[NestedKey, torch.Tensor]) -> dict[NestedKey, torch.Tensor]:
+        """The wrapped transform's ``apply_to`` on the group's rows; the other rows pass through."""
         dim = self._row_dim(data)
         return self._merge(data, self.inner.apply_to(self._slice(data, dim)), dim)
 
     def replay(
         self, data: dict[NestedKey, torch.Tensor], recorded: torch.Tensor | None
     ) -> dict[NestedKey, torch.Tensor]:
+        """The wrapped transform's ``replay`` on the group's rows (and of what they sent)."""
         dim = self._row_dim(data)
         sub_recorded = None
         if recorded is not None:
@@ -158,6 +160,7 @@ class RowGroup(AgentTransform):
 
     # ------------------------------------------------------------- plumbing
     def bind(self, *, stay_action: int | None = None, n_actions: int | None = None) -> RowGroup:
+        """Bind the wrapped transform to the game; returns ``self``."""
         self.inner.bind(stay_action=stay_action, n_actions=n_actions)
         return self
 
@@ -168,6 +171,7 @@ class RowGroup(AgentTransform):
         self.inner.set_seeds(seeds)
 
     def update(self, batch: TensorDictBase) -> None:
+        """Update the wrapped transform's statistics from the group's rows of ``batch``."""
         if batch.batch_dims == 0 or batch.shape[0] != self.n_rows:
             raise ValueError(
                 f"RowGroup({type(self.inner).__name__}).update: expected a batch with {self.n_rows} "
@@ -176,12 +180,15 @@ class RowGroup(AgentTransform):
         self.inner.update(batch[self.start : self.stop])
 
     def set_episode(self, episode: int) -> None:
+        """Tell the wrapped transform the training episode."""
         self.inner.set_episode(episode)
 
-    def state_dict(self, *args, **kwargs):  # the wrapped transform's state, unprefixed
+    def state_dict(self, *args, **kwargs):
+        """The wrapped transform's state, unprefixed (as the job alone saves it)."""
         return self.inner.state_dict(*args, **kwargs)
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Load a state of the wrapped transform (as the job alone saved it)."""
         return self.inner.load_state_dict(state_dict, strict=strict, assign=assign)
 
     def _repr_params(self) -> dict[str, Any]:
