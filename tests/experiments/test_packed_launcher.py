@@ -40,7 +40,8 @@ def _train_m(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
 
 
 def test_a_packed_multirun_gives_each_job_its_run_alone(tmp_path):
-    out = _train_m(tmp_path, CONDITIONS, *TINY)
+    # one worker: the three jobs stay one pack (with more cores it is halved so that none idles)
+    out = _train_m(tmp_path, CONDITIONS, *TINY, "hydra.launcher.n_workers=1")
     assert out.returncode == 0, out.stderr[-3000:]
     assert "3 job(s) in 1 pack(s)" in out.stderr + out.stdout
     runs = find_run_dirs(tmp_path / "sweep")
@@ -58,7 +59,7 @@ def test_a_packed_multirun_gives_each_job_its_run_alone(tmp_path):
             pd.read_csv(run / "eval.csv"), pd.read_csv(Path(alone.run_dir) / "eval.csv"), rtol=1e-5, atol=1e-6
         )
     # a re-launch skips the complete runs
-    again = _train_m(tmp_path, CONDITIONS, *TINY)
+    again = _train_m(tmp_path, CONDITIONS, *TINY, "hydra.launcher.n_workers=1")
     assert again.returncode == 0 and (again.stderr + again.stdout).count("skipped:") == 3
 
 
