@@ -1,127 +1,279 @@
-"""Throughput of the pybullet Escape Room and where a step's time goes.
+"""Speed and accuracy of the pybullet Escape Room, before and after, in one run.
 
-Runs ER(N, M) episodes of ``max_steps`` random joint actions (the worst case: no episode
-ends early, and most steps move some robot) for each batch size B and reports, as medians
-over repeats:
+Every ``--physics`` setting is a preset of :data:`~pimbot_rl.envs.bullet.core.PHYSICS_PRESETS`
+(``v0``: the robot room as first released; ``fast``: the default) with optional overrides,
+``NAME[,option=value...]``, e.g. ``fast,control_substeps=1``. The first setting is the
+reference the others are compared with.
 
-* simulated env-steps per second (room-steps: B per ``env.step`` call) and wall time of one
-  episode per room;
-* the split of one ``env.step``: physics (``stepSimulation``), controller + state reading
-  (the rest of the drive loop: numpy maths, pose / joint reads, motor commands), core (rules,
-  zones, tensors) and the TorchRL wrapper (``EnvBase.step`` around the core).
+Speed
+    ER(N, M) episodes of ``max_steps`` random joint actions (the worst case: no episode ends
+    early, and most steps move some robot), the same actions for every setting, at each batch
+    size B. The settings take turns within every repeat, so a load change on the machine hits
+    them alike; the table shows medians over the repeats of the wall time of one episode per
+    room (``core``: ``BulletEscapeRoomCore.step``, what the trainer and the evaluation call;
+    ``env``: ``BulletEscapeRoomEnv.step``, with TorchRL's wrapper), the CPU time of the core
+    (what the wall time would be on an idle core: on a shared machine the wall time also
+    counts the waits for a CPU), the split of a core step's CPU time into physics
+    (``stepSimulation``), controller (the rest of the drive loop: the control maths, pose and
+    joint reads, motor commands, sleeping and freezing) and the rest of the core (rules,
+    zones, tensors), and the control ticks per step (of the batch's longest room).
 
-The split comes from timing wrappers installed on the env instance; the library code has no
-instrumentation. Usage::
+Accuracy (``--accuracy``)
+    Random action sequences from random start zones (``--accuracy-rooms`` rooms x
+    ``max_steps`` steps, lanes and triangle layouts), the same for every setting, against the
+    abstract room and against the reference setting. *abstract*: of the room-steps compared
+    (a room is compared until its zones first differ from the abstract room's), how many had a
+    collision or block, and how many of those changed the outcome (zones, rewards, door,
+    termination); a changed outcome without a collision or block would be a bug. *vs
+    reference*: of the room-steps where both settings still agree with each other, the share
+    with the same zones, and the median / 99th percentile of the distance between the robots'
+    positions, and of the relative difference of a moving robot's energy and distance.
 
-    python benchmarks/bench_bullet.py                      # B = 1, 8, 32, ER(2,1)
-    python benchmarks/bench_bullet.py --batch-sizes 1 4 --n-agents 3 --min-at-lever 2
+Usage::
+
+    python benchmarks/bench_bullet.py                      # v0 vs fast, ER(2,1) and ER(4,2), B = 1, 8
+    python benchmarks/bench_bullet.py --accuracy --physics v0 fast "fast,control_substeps=1"
+    python benchmarks/bench_bullet.py --rooms 4,3 --batch-sizes 1 --layout triangle
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import statistics
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
+import pimbot_rl.envs.bullet.core as bullet_core
 from pimbot_rl import keys
+from pimbot_rl.envs import EscapeRoomEnv
 from pimbot_rl.envs.bullet import BulletEscapeRoomEnv
+
+OUTCOME = (keys.POSITION, keys.REWARD, keys.TERMINATED, keys.DOOR_OPEN)
 
 
 class _Timer:
-    """Accumulates wall and CPU seconds spent in the wrapped callable."""
+    """Accumulates the wall seconds spent in the wrapped callable."""
 
     def __init__(self, fn: Callable) -> None:
-        self.fn, self.wall, self.calls = fn, 0.0, 0
+        self.fn, self.wall, self.cpu = fn, 0.0, 0.0
 
     def __call__(self, *args, **kwargs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             return self.fn(*args, **kwargs)
         finally:
             self.wall += time.perf_counter() - t0
-            self.calls += 1
+            self.cpu += time.process_time() - c0
 
 
-def bench(
-    batch: int, n_agents: int, min_at_lever: int, episodes: int, repeats: int, layout: str, seed: int = 0
-) -> dict[str, float]:
-    env = BulletEscapeRoomEnv(n_agents, min_at_lever, batch_size=(batch,) if batch > 1 else (), layout=layout)
-    core = env.core
-    physics = core._step_sim = _Timer(core._step_sim)
-    drive = core._drive = _Timer(core._drive)
-    core_step = core.step = _Timer(core.step)
-    gen = torch.Generator().manual_seed(seed)
-    shape = (*env.batch_size, n_agents)
-    rows = []
-    for _ in range(repeats + 1):  # the first repeat warms up and is dropped
-        for timer in (physics, drive, core_step):
-            timer.wall, timer.calls = 0.0, 0
-        wall = cpu = 0.0
-        ticks = 0
-        for _ in range(episodes):
-            td = env.reset()
-            for _ in range(env.max_steps):
-                td.set(keys.ACTION, torch.randint(0, 3, shape, generator=gen))
-                t0, c0 = time.perf_counter(), time.process_time()
-                td = env.step(td)
-                wall += time.perf_counter() - t0
-                cpu += time.process_time() - c0
-                ticks += core.last_step_info["ticks"]
-                td = td.get("next")
-        n_calls = episodes * env.max_steps
-        rows.append(
+def parse_setting(spec: str) -> tuple[str, dict]:
+    """``"fast,control_substeps=1"`` -> ``("fast,control_substeps=1", {"physics": "fast", ...})``."""
+    name, *overrides = spec.split(",")
+    options: dict = {"physics": name}
+    for o in overrides:
+        k, _, v = o.partition("=")
+        options[k.strip()] = ast.literal_eval(v.strip())
+    return spec, options
+
+
+# ------------------------------------------------------------------------------ speed
+class _Bench:
+    """One env of one setting, with timers on the drive loop and the physics step."""
+
+    def __init__(self, room: tuple[int, int], batch: int, layout: str, options: dict) -> None:
+        self.env = BulletEscapeRoomEnv(
+            *room, batch_size=(batch,) if batch > 1 else (), layout=layout, **options
+        )
+        self.core = self.env.core
+        self.batch, self.n = batch, room[0]
+        self.core_step = self.core.step = _Timer(self.core.step)
+        self.rows: list[dict] = []
+
+    def run(self, episodes: int, seed: int) -> None:
+        env, core = self.env, self.core
+        gen = torch.Generator().manual_seed(seed)
+        shape = (*env.batch_size, self.n)
+        drive = _Timer(bullet_core.drive)
+        bullet_core.drive = drive
+        td = env.reset()  # (builds the world on the first call)
+        physics = core.world.step_simulation = _Timer(core.world.step_simulation)
+        try:
+            self.core_step.wall = self.core_step.cpu = wall = 0.0
+            ticks = 0
+            for _ in range(episodes):
+                td = env.reset()
+                for _ in range(env.max_steps):
+                    td.set(keys.ACTION, torch.randint(0, 3, shape, generator=gen))
+                    t0 = time.perf_counter()
+                    td = env.step(td)
+                    wall += time.perf_counter() - t0
+                    ticks += core.last_step_info["ticks"]
+                    td = td.get("next")
+        finally:
+            bullet_core.drive = drive.fn
+            core.world.step_simulation = physics.fn
+        n_steps = episodes * env.max_steps
+        core_wall, core_cpu = self.core_step.wall, self.core_step.cpu
+        self.rows.append(
             {
-                "steps_per_s": n_calls * batch / wall,
-                "cpu_steps_per_s": n_calls * batch / cpu,
-                "ms_per_call": 1e3 * wall / n_calls,
-                "episode_ms_per_room": 1e3 * wall / episodes / batch,
-                "physics": physics.wall / wall,
-                "control": (drive.wall - physics.wall) / wall,
-                "core": (core_step.wall - drive.wall) / wall,
-                "wrapper": (wall - core_step.wall) / wall,
-                "ticks": ticks / n_calls,
+                "env_ms": 1e3 * wall / episodes / self.batch,
+                "core_ms": 1e3 * core_wall / episodes / self.batch,
+                "core_cpu_ms": 1e3 * core_cpu / episodes / self.batch,
+                "physics": physics.cpu / core_cpu,
+                "control": (drive.cpu - physics.cpu) / core_cpu,
+                "rest": (core_cpu - drive.cpu) / core_cpu,
+                "ticks": ticks / n_steps,
             }
         )
-    env.close()
-    return {k: statistics.median(r[k] for r in rows[1:]) for k in rows[0]}
+
+    def median(self) -> dict[str, float]:
+        return {k: statistics.median(r[k] for r in self.rows[1:]) for k in self.rows[0]}
+
+
+def speed(args, settings: list[tuple[str, dict]]) -> None:
+    print(
+        f"\nspeed: {args.layout} layout, random actions, {args.repeats} repeats x {args.episodes} episodes "
+        f"x max_steps, settings taking turns; medians over the repeats\n"
+    )
+    print(
+        "| room | B | setting | core ms / episode / room | speed-up | core CPU ms | speed-up "
+        "| env ms / episode / room | speed-up | physics | controller | rest of core | control ticks / step |"
+    )
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for room in args.rooms:
+        for batch in args.batch_sizes:
+            benches = [_Bench(room, batch, args.layout, opts) for _, opts in settings]
+            for r in range(args.repeats + 1):  # the first repeat warms up and is dropped
+                for b in benches:
+                    b.run(args.episodes, seed=1000 * r + batch)
+            res = [b.median() for b in benches]
+            for (name, _), m in zip(settings, res):
+                print(
+                    f"| ER({room[0]},{room[1]}) | {batch} | `{name}` | {m['core_ms']:.2f} "
+                    f"| {res[0]['core_ms'] / m['core_ms']:.1f}x | {m['core_cpu_ms']:.2f} "
+                    f"| {res[0]['core_cpu_ms'] / m['core_cpu_ms']:.1f}x | {m['env_ms']:.2f} "
+                    f"| {res[0]['env_ms'] / m['env_ms']:.1f}x | {100 * m['physics']:.0f} % "
+                    f"| {100 * m['control']:.0f} % | {100 * m['rest']:.0f} % | {m['ticks']:.1f} |"
+                )
+            for b in benches:
+                b.env.close()
+
+
+# --------------------------------------------------------------------------- accuracy
+def _episode(env, starts_seed: int, actions: torch.Tensor) -> list:
+    """Per step: (next td, collided-or-blocked per room) of one batch of sequences."""
+    env.set_seed(starts_seed)
+    td = env.reset()
+    out = []
+    for a in actions:
+        td = td.clone()
+        td.set(keys.ACTION, a)
+        nxt = env.step(td).get("next")
+        disturbed = torch.zeros(env.batch_size, dtype=torch.bool)
+        if isinstance(env, BulletEscapeRoomEnv):
+            collided = torch.as_tensor(env.core.last_step_info["collided"]).reshape(*env.batch_size, -1)
+            disturbed = collided.any(-1) | nxt.get(keys.BLOCKED).reshape(*env.batch_size, -1).any(-1)
+        out.append((nxt, disturbed, None if not isinstance(env, BulletEscapeRoomEnv) else env.state["pose"]))
+        td = nxt
+    return out
+
+
+def _same(a, b) -> torch.Tensor:
+    same = torch.ones(a.batch_size, dtype=torch.bool)
+    for key in OUTCOME:
+        same &= (a.get(key) == b.get(key)).reshape(*a.batch_size, -1).all(-1)
+    return same
+
+
+def accuracy(args, settings: list[tuple[str, dict]]) -> None:
+    n_rooms = args.accuracy_rooms
+    print(
+        f"\naccuracy: {n_rooms} random {5}-step sequences from random starts per room and layout; "
+        f"reference `{settings[0][0]}`\n"
+    )
+    print(
+        "| room | layout | setting | room-steps vs abstract | with collision/block | changed outcome "
+        "| changed w/o collision | same zones as ref | Δposition median / p99 (m) "
+        "| Δenergy median / p99 | Δdistance median / p99 |"
+    )
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for room in args.rooms:
+        for layout in ("lanes", "triangle"):
+            gen = torch.Generator().manual_seed(11)
+            actions = torch.randint(0, 3, (5, n_rooms, room[0]), generator=gen)
+            abstract = _episode(EscapeRoomEnv(*room, randomize=True, batch_size=(n_rooms,)), 3, actions)
+            ref = None
+            for name, opts in settings:
+                env = BulletEscapeRoomEnv(*room, randomize=True, batch_size=(n_rooms,), layout=layout, **opts)
+                got = _episode(env, 3, actions)
+                env.close()
+                sync = torch.ones(n_rooms, dtype=torch.bool)
+                compared = disturbed_n = changed = bug = 0
+                for (g, dist, _), (w, _, _) in zip(got, abstract):
+                    same = _same(g, w)
+                    compared += int(sync.sum())
+                    disturbed_n += int((sync & dist).sum())
+                    changed += int((sync & dist & ~same).sum())
+                    bug += int((sync & ~dist & ~same).sum())
+                    sync &= same
+                cells = [f"{compared}", f"{disturbed_n}", f"{changed}", f"{bug}"]
+                if ref is None:
+                    ref = got
+                    cells += ["—", "—", "—", "—"]
+                else:
+                    sync = torch.ones(n_rooms, dtype=torch.bool)
+                    n_cmp = n_same = 0
+                    dpos, den, ddist = [], [], []
+                    for (g, _, gp), (r, _, rp) in zip(got, ref):
+                        same = _same(g, r)
+                        n_cmp += int(sync.sum())
+                        n_same += int((sync & same).sum())
+                        both = sync & same
+                        dpos.append((gp[..., :2] - rp[..., :2]).norm(dim=-1)[both].reshape(-1))
+                        for key, acc in ((keys.ENERGY, den), (keys.DISTANCE, ddist)):
+                            x, y = g.get(key)[both].reshape(-1), r.get(key)[both].reshape(-1)
+                            moving = y > 1e-2  # (J or m): robots that moved
+                            acc.append(((x - y).abs() / y)[moving])
+                        sync = both
+                    q = lambda xs: np.quantile(torch.cat(xs).numpy(), [0.5, 0.99])  # noqa: E731
+                    p, e, d = q(dpos), q(den), q(ddist)
+                    cells += [
+                        f"{n_same}/{n_cmp}",
+                        f"{p[0]:.3f} / {p[1]:.3f}",
+                        f"{100 * e[0]:.0f} % / {100 * e[1]:.0f} %",
+                        f"{100 * d[0]:.1f} % / {100 * d[1]:.0f} %",
+                    ]
+                print(f"| ER({room[0]},{room[1]}) | {layout} | `{name}` | " + " | ".join(cells) + " |")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 32])
-    parser.add_argument("--n-agents", type=int, default=2)
-    parser.add_argument("--min-at-lever", type=int, default=1)
+    parser.add_argument("--physics", nargs="+", default=["v0", "fast"], help="settings, the reference first")
+    parser.add_argument(
+        "--rooms",
+        nargs="+",
+        default=[(2, 1), (4, 2)],
+        type=lambda s: tuple(int(x) for x in s.split(",")),
+        help="N,M of each room",
+    )
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--episodes", type=int, default=8, help="episodes per repeat")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--layout", default="lanes", choices=["lanes", "triangle"])
+    parser.add_argument("--layout", default="lanes", choices=["lanes", "triangle"], help="of the speed runs")
+    parser.add_argument("--accuracy", action="store_true", help="also measure the accuracy of each setting")
+    parser.add_argument("--accuracy-rooms", type=int, default=64)
+    parser.add_argument("--no-speed", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    results = {
-        b: bench(b, args.n_agents, args.min_at_lever, args.episodes, args.repeats, args.layout)
-        for b in args.batch_sizes
-    }
-    base = results[args.batch_sizes[0]]["episode_ms_per_room"]
-    print(
-        f"\nER({args.n_agents},{args.min_at_lever}) {args.layout}, random actions, "
-        f"{args.repeats} repeats x {args.episodes} episodes x max_steps; medians\n"
-    )
-    print(
-        "| B | env-steps/s (wall) | env-steps/s (CPU) | ms / env.step | episode ms / room "
-        "| speed-up / room | physics | controller + reading | core | TorchRL wrapper "
-        "| ticks / step |"
-    )
-    print("|---:" * 11 + "|")
-    for b, r in results.items():
-        print(
-            f"| {b} | {r['steps_per_s']:.0f} | {r['cpu_steps_per_s']:.0f} "
-            f"| {r['ms_per_call']:.2f} | {r['episode_ms_per_room']:.2f} "
-            f"| {base / r['episode_ms_per_room']:.1f}x | {100 * r['physics']:.0f} % "
-            f"| {100 * r['control']:.0f} % | {100 * r['core']:.0f} % "
-            f"| {100 * r['wrapper']:.0f} % | {r['ticks']:.1f} |"
-        )
+    settings = [parse_setting(s) for s in args.physics]
+    if not args.no_speed:
+        speed(args, settings)
+    if args.accuracy:
+        accuracy(args, settings)
 
 
 if __name__ == "__main__":

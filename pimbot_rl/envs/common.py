@@ -74,6 +74,17 @@ class GameCore(abc.ABC):
     def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor) -> tuple[State, StepOutput]:
         """Advance every episode by one step (``t`` included) and return the new state."""
 
+    def step_live(
+        self, state: State, action: torch.Tensor, incentive: torch.Tensor, live: torch.Tensor
+    ) -> tuple[State, StepOutput]:
+        """:meth:`step`, for a caller that uses only the episodes where ``live`` (``[*B]`` bool) is true.
+
+        A rollout that records one episode per batch row ignores the steps after an episode
+        ended; a core whose steps are costly (the robot room) may then skip simulating those
+        rows, and what it returns for them is meaningless. The default is :meth:`step`.
+        """
+        return self.step(state, action, incentive)
+
     def reset(
         self,
         state: State | None,

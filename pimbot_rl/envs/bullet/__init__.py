@@ -46,20 +46,27 @@ Collisions
     range of another robot or a wall during the last step.
 
 Physics
-    Time step 1/20 s (control at the same rate), 10 solver iterations, robots at up to
+    Time step 1/15 s (control at the same rate), 10 solver iterations, robots at up to
     0.45 m/s (about twice a TurtleBot3 Burger) in rooms of 2.1 m x 1.1 m (N = 2), so a move
     to a neighbouring zone takes ~1.5 s of simulated time. ``energy`` is the mechanical
-    work of both wheel motors, ``sum |torque * joint velocity| * dt`` over the ticks
+    work of both wheel motors, ``sum |torque * joint velocity| * dt`` over the physics steps
     (braking counts too); ``distance`` is the length of the base's path on the floor.
+    ``physics="v0"`` gives the settings of the first release (1/20 s, every room of a batch
+    driven until the whole batch has settled, visuals built eagerly); the presets are
+    :data:`~.core.PHYSICS_PRESETS`, and ``benchmarks/bench_bullet.py`` measures their speed
+    and what the faster one costs in accuracy.
 
 Batching
     ``batch_size=[*B]`` rooms live side by side in *one* pybullet client (a grid, each
-    room walled in, :mod:`.world`) and are stepped together by one ``stepSimulation`` loop;
-    all wheel commands are computed with batched numpy maths. The solver runs a fixed number
-    of iterations and parked robots are frozen, so a room's outcome does not depend on the
-    other rooms of the batch (equal to ~1e-12 m for rooms without collisions). A trainer
-    can drive :class:`BulletEscapeRoomCore` directly, exactly like
-    :class:`~pimbot_rl.envs.EscapeRoomCore` (any batch shape, flattened internally).
+    room walled in, :mod:`.world`) and are stepped together by one ``stepSimulation`` loop.
+    The solver runs a fixed number of iterations and parked robots are frozen; a room whose
+    robots are all parked or stalled stops and is taken out of the simulation while the others
+    drive on, so a room's outcome does not depend on the other rooms of the batch (up to
+    float rounding in rooms with collisions), and a batched step costs what its rooms cost.
+    :meth:`BulletEscapeRoomCore.step_live` also skips rooms whose episode has ended (the
+    trainer's rollouts use it). A trainer can drive :class:`BulletEscapeRoomCore` directly,
+    exactly like :class:`~pimbot_rl.envs.EscapeRoomCore` (any batch shape, flattened
+    internally).
 
 Modules
     :mod:`.layout` (robot geometry, zones and slots; numpy only), :mod:`.world` (the pybullet
@@ -67,6 +74,8 @@ Modules
     TorchRL env) and :mod:`.recording` (:func:`record_episode`).
 
 Version History:
+    * v1: physics presets (``physics="fast"``, the default: 15 Hz, rooms stop on their own;
+      ``"v0"``: the first release's settings), ``step_live``, lazy visuals.
     * v0: first release.
 """
 

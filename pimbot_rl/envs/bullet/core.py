@@ -35,6 +35,29 @@ from pimbot_rl.envs.escape_room import EscapeRoomCore
 #: the state entries of the abstract room (the robot room adds ``pose``)
 _RULES_STATE = ("position", "total_given", "t")
 
+#: The physics and scheduling presets of ``physics=`` (explicit keyword arguments override
+#: them). ``"v0"`` is the robot room as first released (physics and control at 20 Hz, every
+#: room of a batch driven until the whole batch has settled); ``"fast"`` (the default) steps
+#: physics and control at 15 Hz, ends and freezes every room on its own, and creates the zone
+#: and door visuals only for rendering. ``benchmarks/bench_bullet.py --accuracy`` measures
+#: both, and what each difference costs in accuracy (docs/results/ROBOTS.md).
+PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
+    "v0": {
+        "time_step": 1.0 / 20.0,
+        "control_substeps": 1,
+        "solver_iterations": 10,
+        "stop_idle_rooms": False,
+        "eager_visuals": True,
+    },
+    "fast": {
+        "time_step": 1.0 / 15.0,
+        "control_substeps": 1,
+        "solver_iterations": 10,
+        "stop_idle_rooms": True,
+        "eager_visuals": False,
+    },
+}
+
 
 class BulletEscapeRoomCore(EscapeRoomCore):
     """ER(N, M) dynamics with the robots' zones computed by pybullet (:mod:`pimbot_rl.envs.bullet`).
@@ -58,8 +81,17 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         layout: ``"lanes"`` (default, collision-free) or ``"triangle"`` (crossing paths).
         zone_spacing: distance between neighbouring zone centres (m, > 0.4).
         slot_spacing: distance between the slots of two robots in a zone (m).
-        time_step: physics time step = control period (s). 1/20 s keeps a parked robot
-            still to ~1 mm per 5 s and drives straight to 0.02 rad; 1/15 s does not.
+        physics: the preset (:data:`PHYSICS_PRESETS`, ``"fast"`` or ``"v0"``) that gives the
+            five options below their values when they are ``None``.
+        time_step: physics time step (s). 1/20 s keeps a parked robot still to ~1 mm per
+            5 s and drives straight to 0.02 rad; 1/15 s does not.
+        control_substeps: physics steps per control tick (the controller reads the poses and
+            sets the wheel speeds once per tick of ``time_step * control_substeps``).
+        stop_idle_rooms: end a room's drive as soon as its robots are all parked or stalled,
+            and freeze it (it is no longer simulated, :mod:`.controller`); ``False`` drives
+            every room until the whole batch has settled (v0).
+        eager_visuals: build the zone, floor and door visuals with the world (v0) instead of
+            on the first :meth:`render`.
         max_drive_time: simulated time limit of one env step (s).
         max_speed: top linear speed (m/s; a real TurtleBot3 Burger does 0.22, the wheels'
             velocity limit allows 15 rad/s x 0.033 m = 0.495).
@@ -72,6 +104,9 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         settle_time: an arrived robot brakes this long before it is parked (s).
         wheel_torque: torque limit of the wheel motors (N m; the URDF's effort limit).
         solver_iterations: pybullet constraint-solver iterations.
+
+    Time limits (``max_drive_time``, ``stall_time``, ``settle_time``) are counted in control
+    ticks, rounded.
 
     Examples:
         >>> import torch
@@ -92,7 +127,11 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         layout: str = "lanes",
         zone_spacing: float = 0.6,
         slot_spacing: float = 0.3,
-        time_step: float = 1.0 / 20.0,
+        physics: str = "fast",
+        time_step: float | None = None,
+        control_substeps: int | None = None,
+        stop_idle_rooms: bool | None = None,
+        eager_visuals: bool | None = None,
         max_drive_time: float = 6.0,
         max_speed: float = 0.45,
         max_turn_rate: float = 3.0,
@@ -103,9 +142,17 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         stall_time: float = 1.0,
         settle_time: float = 0.1,
         wheel_torque: float = 0.3,
-        solver_iterations: int = 10,
+        solver_iterations: int | None = None,
     ) -> None:
         super().__init__(n_agents, min_at_lever, max_steps, randomize)
+        if physics not in PHYSICS_PRESETS:
+            raise ValueError(f"physics must be one of {sorted(PHYSICS_PRESETS)}, got {physics!r}")
+        preset = PHYSICS_PRESETS[physics]
+        time_step = preset["time_step"] if time_step is None else time_step
+        control_substeps = preset["control_substeps"] if control_substeps is None else control_substeps
+        solver_iterations = preset["solver_iterations"] if solver_iterations is None else solver_iterations
+        stop_idle_rooms = preset["stop_idle_rooms"] if stop_idle_rooms is None else stop_idle_rooms
+        eager_visuals = preset["eager_visuals"] if eager_visuals is None else eager_visuals
         positive = {
             "zone_spacing": zone_spacing,
             "time_step": time_step,
@@ -130,10 +177,18 @@ class BulletEscapeRoomCore(EscapeRoomCore):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         self.layout = RoomLayout.make(layout, n_agents, zone_spacing, slot_spacing)
         self.layout_name = layout
+        self.physics = physics
         self.time_step = float(time_step)
-        self.max_ticks = max(1, round(max_drive_time / time_step))
-        self.stall_ticks = max(1, round(stall_time / time_step))
-        self.settle_ticks = max(1, round(settle_time / time_step))
+        self.control_substeps = _check_int("control_substeps", control_substeps, 1)
+        for name, flag in (("stop_idle_rooms", stop_idle_rooms), ("eager_visuals", eager_visuals)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"{name} must be a bool, got {flag!r}")
+        self.stop_idle_rooms = stop_idle_rooms
+        #: the control period (s): one tick of the controller
+        self.control_period = self.time_step * self.control_substeps
+        self.max_ticks = max(1, round(max_drive_time / self.control_period))
+        self.stall_ticks = max(1, round(stall_time / self.control_period))
+        self.settle_ticks = max(1, round(settle_time / self.control_period))
         self.max_speed = float(max_speed)
         self.max_turn_rate = float(max_turn_rate)
         self.deceleration = float(deceleration)
@@ -144,7 +199,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         self.solver_iterations = _check_int("solver_iterations", solver_iterations, 1)
         #: Called every ``frame_every`` control ticks during a step (``record_episode``).
         self.frame_hook: Callable[[], None] | None = None
-        self.frame_every = 3
+        self.frame_every = max(1, round(0.15 / self.control_period))
         #: Diagnostics of the last step (numpy, flat over rooms): ``ticks``, ``collided``.
         self.last_step_info: dict[str, Any] = {}
         #: The physical rooms (built on the first reset).
@@ -154,6 +209,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
             time_step=self.time_step,
             solver_iterations=self.solver_iterations,
             wheel_torque=self.wheel_torque,
+            eager_visuals=eager_visuals,
         )
 
     # ------------------------------------------------------------- GameCore
@@ -194,6 +250,21 @@ class BulletEscapeRoomCore(EscapeRoomCore):
 
     def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor) -> tuple[State, StepOutput]:
         """Drive every robot to its target zone, then apply the rules to the zones reached."""
+        return self._step(state, action, incentive, None)
+
+    def step_live(
+        self, state: State, action: torch.Tensor, incentive: torch.Tensor, live: torch.Tensor
+    ) -> tuple[State, StepOutput]:
+        """:meth:`step`, simulating only the rooms where ``live`` is true (with ``stop_idle_rooms``).
+
+        The robots of the other rooms do not move: those rooms count as everyone having
+        stayed, with no energy or distance, and cost nothing.
+        """
+        return self._step(state, action, incentive, live if self.stop_idle_rooms else None)
+
+    def _step(
+        self, state: State, action: torch.Tensor, incentive: torch.Tensor, live: torch.Tensor | None
+    ) -> tuple[State, StepOutput]:
         batch_shape = state["t"].shape
         n_rooms, n = math.prod(batch_shape), self.n_agents
         if tuple(action.shape) != (*batch_shape, n) or n_rooms != self.world.n_rooms:
@@ -204,10 +275,14 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         device = state["position"].device
         target = action.reshape(n_rooms, n).long().cpu().numpy()
         previous = state["position"].reshape(n_rooms, n).cpu().numpy()
-        energy, distance, self.last_step_info = drive(self.world, target, self)
+        skip = None if live is None else ~live.reshape(-1).cpu().numpy()
+        energy, distance, self.last_step_info = drive(self.world, target, self, skip)
         local = self.world.local_poses()  # [B, N, 3]
         zone = self.layout.zone_of(local[..., :2])
         reached = np.where(zone < 0, previous, zone)  # the zone rule (module docstring)
+        if skip is not None:  # skipped rooms: nobody moved
+            reached[skip] = previous[skip]
+            target = np.where(skip[:, None], previous, target)
 
         # the abstract room's step, on the zones the robots reached instead of their targets
         reached_t = torch.as_tensor(reached, device=device).reshape(*batch_shape, n)

@@ -9,10 +9,17 @@ knows nothing of the game's rules (:mod:`.core`) or of how the robots drive
 (:mod:`.controller`).
 
 Physics
-    10 solver iterations that always all run, deterministic overlapping pairs, and the time
-    step of the core (1/20 s by default). A robot that is put to sleep is skipped by Bullet
-    until a command or a collision wakes it, so a room's outcome does not depend on the other
-    rooms of the batch.
+    A fixed number of solver iterations that always all run, deterministic overlapping pairs,
+    and the time step of the core. A robot that is put to sleep is skipped by Bullet's
+    integrator until a command or a collision wakes it. Bullet still computes the contacts of a
+    sleeping robot with the floor and the walls (~6 us per robot and tick), so a room whose
+    robots are all asleep can be *frozen* (:meth:`BulletWorld.freeze`: its robots stop taking
+    part in collision detection) and costs nothing more until it is thawed.
+
+Visuals
+    The floor tiles, zones and door panels have no collision shape, but every body costs the
+    physics step ~0.35 us per tick; with ``eager_visuals=False`` they are created on the first
+    :meth:`BulletWorld.render` only (the walls and robots always exist).
 """
 
 from __future__ import annotations
@@ -55,6 +62,8 @@ class BulletWorld:
         time_step: physics time step (s).
         solver_iterations: constraint-solver iterations.
         wheel_torque: torque limit of the wheel motors (N m).
+        eager_visuals: create the floor, zone and door bodies at :meth:`build` (``True``) or
+            on the first :meth:`render` (``False``).
 
     Attributes:
         client: the pybullet client, or ``None`` before :meth:`build` and after :meth:`close`.
@@ -73,12 +82,14 @@ class BulletWorld:
         time_step: float,
         solver_iterations: int,
         wheel_torque: float,
+        eager_visuals: bool = True,
     ) -> None:
         self.n_agents = n_agents
         self.layout = layout
         self.time_step = time_step
         self.solver_iterations = solver_iterations
         self.wheel_torque = wheel_torque
+        self.eager_visuals = eager_visuals
         self.client: bullet_client.BulletClient | None = None
         self.n_rooms = 0
 
@@ -129,32 +140,15 @@ class BulletWorld:
         wall_vis = c.createVisualShapeArray(
             [pybullet.GEOM_BOX] * 4, halfExtents=wall_half, visualFramePositions=wall_pos
         )
-        floor_vis = c.createVisualShape(
-            pybullet.GEOM_BOX, halfExtents=[hx, hy, 0.001], rgbaColor=[0.92, 0.92, 0.9, 1]
-        )
-        zone_vis = [
-            c.createVisualShape(
-                pybullet.GEOM_BOX,
-                halfExtents=[*lay.zone_half[z], 0.002],
-                rgbaColor=_ZONE_COLOURS[z],
-            )
-            for z in range(3)
-        ]
-        # The door: a panel in the wall behind the door zone, coloured by door_open.
-        door_vis = c.createVisualShape(
-            pybullet.GEOM_BOX, halfExtents=[*lay.door_half, h / 2 + 0.01], rgbaColor=_DOOR_CLOSED
-        )
-        self._door_bodies = []
-        for b in range(n_rooms):
-            ox, oy = self.origin[b]
-            c.createMultiBody(0, wall_col, wall_vis, [ox, oy, 0])
-            c.createMultiBody(0, -1, floor_vis, [ox, oy, 0.001])
-            for z in range(3):
-                cx, cy = lay.zone_centre[z]
-                c.createMultiBody(0, -1, zone_vis[z], [ox + cx, oy + cy, 0.003])
-            px, py = lay.door_centre
-            self._door_bodies.append(c.createMultiBody(0, -1, door_vis, [ox + px, oy + py, h / 2]))
+        self.n_rooms = n_rooms
+        self._door_bodies: list[int] = []
         self._door_shown = np.zeros(n_rooms, dtype=bool)
+        self._door_open = np.zeros(n_rooms, dtype=bool)
+        visuals = self._visual_shapes() if self.eager_visuals else None
+        for b in range(n_rooms):
+            c.createMultiBody(0, wall_col, wall_vis, [*self.origin[b], 0])
+            if visuals is not None:  # (v0's order of the bodies: a room's walls, then its visuals)
+                self._room_visuals(b, visuals)
 
         urdf = str(robot_urdf_path())
         # Load every robot at its own start slot: robots loaded on top of each other would
@@ -200,7 +194,47 @@ class BulletWorld:
                 sleepThreshold=_SLEEP_THRESHOLD,
                 activationState=pybullet.ACTIVATION_STATE_ENABLE_SLEEPING,
             )
-        self.n_rooms = n_rooms
+        self._links = list(range(-1, c.getNumJoints(self.robot_ids[0])))
+        self.frozen = np.zeros(n_rooms, dtype=bool)
+
+    def _visual_shapes(self) -> tuple[int, list[int], int]:
+        """The floor tile's, the zones' and the door panel's visual shapes (no collision)."""
+        c, lay = self.client, self.layout
+        hx, hy = lay.half_size
+        floor_vis = c.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=[hx, hy, 0.001], rgbaColor=[0.92, 0.92, 0.9, 1]
+        )
+        zone_vis = [
+            c.createVisualShape(
+                pybullet.GEOM_BOX,
+                halfExtents=[*lay.zone_half[z], 0.002],
+                rgbaColor=_ZONE_COLOURS[z],
+            )
+            for z in range(3)
+        ]
+        # The door: a panel in the wall behind the door zone, coloured by door_open.
+        door_vis = c.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=[*lay.door_half, _WALL_HEIGHT / 2 + 0.01], rgbaColor=_DOOR_CLOSED
+        )
+        return floor_vis, zone_vis, door_vis
+
+    def _room_visuals(self, b: int, shapes: tuple[int, list[int], int]) -> None:
+        c, lay, (floor_vis, zone_vis, door_vis) = self.client, self.layout, shapes
+        ox, oy = self.origin[b]
+        c.createMultiBody(0, -1, floor_vis, [ox, oy, 0.001])
+        for z in range(3):
+            cx, cy = lay.zone_centre[z]
+            c.createMultiBody(0, -1, zone_vis[z], [ox + cx, oy + cy, 0.003])
+        px, py = lay.door_centre
+        self._door_bodies.append(c.createMultiBody(0, -1, door_vis, [ox + px, oy + py, _WALL_HEIGHT / 2]))
+
+    def _build_visuals(self) -> None:
+        """Create every room's floor tile, zones and door panel (lazily, for rendering)."""
+        shapes = self._visual_shapes()
+        for b in range(self.n_rooms):
+            self._room_visuals(b, shapes)
+        self._door_shown[:] = False
+        self.show_door(np.arange(self.n_rooms), self._door_open.copy())
 
     # ----------------------------------------------------------------- robots
     def place(self, rooms: np.ndarray, zones: np.ndarray) -> None:
@@ -238,9 +272,49 @@ class BulletWorld:
         """Let Bullet simulate robot ``body`` again."""
         self._change_dynamics(body, -1, activationState=pybullet.ACTIVATION_STATE_WAKE_UP)
 
-    def read_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """World ``xy`` ``[R, 2]`` and ``yaw`` ``[R]`` of every robot (R = rooms x N)."""
-        raw = np.array([p + q for p, q in map(self.get_pose, self.robot_ids)])
+    def freeze(self, rooms: np.ndarray) -> None:
+        """Take the robots of ``rooms`` (``[K]``), which must all be asleep, out of the simulation.
+
+        A frozen room costs the physics step (almost) nothing: its robots leave collision
+        detection and cannot wake up, so they stay exactly where they are (without collisions
+        nothing would hold them up, but nothing integrates a sleeping body), and nothing of
+        another room can reach them. :meth:`thaw` puts them back before any of them drives.
+        """
+        rooms = rooms[~self.frozen[rooms]]
+        if not len(rooms):
+            return
+        state = pybullet.ACTIVATION_STATE_SLEEP | pybullet.ACTIVATION_STATE_DISABLE_WAKEUP
+        for b in rooms.tolist():
+            for body in self.robot_ids[b * self.n_agents : (b + 1) * self.n_agents]:
+                self._change_dynamics(body, -1, activationState=state)
+        self._set_collisions(rooms, 0, 0)
+        self.frozen[rooms] = True
+
+    def thaw(self, rooms: np.ndarray) -> None:
+        """Put the robots of the frozen ``rooms`` (``[K]``) back into the simulation, asleep."""
+        rooms = rooms[self.frozen[rooms]]
+        if not len(rooms):
+            return
+        # Bullet's defaults for a dynamic body: group 1 (DefaultFilter), colliding with everything
+        self._set_collisions(rooms, 1, -1)
+        # (re-added colliders would wake their body: it goes back to sleep until it drives)
+        state = pybullet.ACTIVATION_STATE_ENABLE_WAKEUP | pybullet.ACTIVATION_STATE_SLEEP
+        for b in rooms.tolist():
+            for body in self.robot_ids[b * self.n_agents : (b + 1) * self.n_agents]:
+                self._change_dynamics(body, -1, activationState=state)
+        self.frozen[rooms] = False
+
+    def _set_collisions(self, rooms: np.ndarray, group: int, mask: int) -> None:
+        n, set_mask = self.n_agents, self.client.setCollisionFilterGroupMask
+        for b in rooms.tolist():
+            for body in self.robot_ids[b * n : (b + 1) * n]:
+                for link in self._links:
+                    set_mask(body, link, group, mask)
+
+    def read_poses(self, bodies: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World ``xy`` ``[R, 2]`` and ``yaw`` ``[R]`` of ``bodies`` (default: every robot,
+        R = rooms x N)."""
+        raw = np.array([p + q for p, q in map(self.get_pose, self.robot_ids if bodies is None else bodies)])
         # Yaw of a robot that stays upright (|roll|, |pitch| < 0.02 rad): the heading error
         # of ignoring the tilt is second order in it.
         return raw[:, :2], 2 * np.arctan2(raw[:, 5], raw[:, 6])
@@ -254,6 +328,9 @@ class BulletWorld:
     # ------------------------------------------------------------- rendering
     def show_door(self, rooms: np.ndarray, is_open: np.ndarray) -> None:
         """Colour the door panels of ``rooms`` (``[K]``) open or closed (``[K]`` bool)."""
+        self._door_open[rooms] = is_open
+        if not self._door_bodies:  # no visuals yet: render() colours them when it makes them
+            return
         changed = self._door_shown[rooms] != is_open
         for b, now_open in zip(rooms[changed].tolist(), is_open[changed].tolist()):
             colour = _DOOR_OPEN if now_open else _DOOR_CLOSED
@@ -266,6 +343,8 @@ class BulletWorld:
             raise RuntimeError("the world is built on the first reset; reset before rendering")
         if not 0 <= room < self.n_rooms:
             raise IndexError(f"room must be in [0, {self.n_rooms}), got {room}")
+        if not self._door_bodies:
+            self._build_visuals()
         c = self.client
         hx, hy = self.layout.half_size
         ox, oy = self.origin[room]
