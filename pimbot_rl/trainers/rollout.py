@@ -101,7 +101,8 @@ def rollout(
             action, inc = step.action, step.incentive
             if act.move:  # the sampled moves, recorded whenever a move manipulation may rewrite them
                 intended.append(action if step.intended is None else step.intended)
-            state, out = core.step(state, action, inc)
+            # (rows whose episode has ended are masked out below: a costly core may skip them)
+            state, out = core.step_live(state, action, inc, alive)
             steps["obs"].append(obs)
             steps["action"].append(action)
             steps["inc"].append(inc)
