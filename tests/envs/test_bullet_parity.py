@@ -23,7 +23,7 @@ from pimbot_rl.envs import EscapeRoomEnv  # noqa: E402
 
 BulletEscapeRoomEnv = pytest.importorskip("pimbot_rl.envs.bullet").BulletEscapeRoomEnv
 
-ROOMS = [(2, 1), (3, 2)]
+ROOMS = [(2, 1), (3, 2), (4, 2), (4, 3)]
 LAYOUTS = ["lanes", "triangle"]
 OUTCOME = (keys.POSITION, keys.REWARD, keys.TERMINATED, keys.DONE, keys.DOOR_OPEN)
 

@@ -265,6 +265,109 @@ def test_two_envs_coexist_in_one_process():
     assert nb[keys.POSITION].tolist() == [2, 0]
 
 
+# ------------------------------------------------------------------------- env presets
+@pytest.mark.parametrize("room", ["er_2_1", "er_4_2", "er_4_3"])
+def test_every_robot_room_preset_is_its_abstract_room_with_robots(room):
+    """A policy trained in ``er_N_M`` is evaluated (and fine-tuned) in ``bullet_er_N_M``."""
+    import importlib.resources
+
+    import yaml
+
+    from pimbot_rl.envs.registry import make_core
+
+    env_dir = importlib.resources.files("pimbot_rl") / "configs" / "env"
+    abstract = yaml.safe_load((env_dir / f"{room}.yaml").read_text())
+    robots = yaml.safe_load((env_dir / f"bullet_{room}.yaml").read_text())
+    assert robots["name"] == f"bullet_{room}" and robots["kind"] == "bullet_escape_room"
+    same = ("n_agents", "min_at_lever", "max_steps", "randomize", "reference")
+    assert {k: robots[k] for k in same} == {k: abstract[k] for k in same}
+    core = make_core(robots["kind"], **{k: robots[k] for k in same[:4]}, options=robots["options"])
+    assert (core.n_agents, core.min_at_lever, core.layout_name) == (
+        abstract["n_agents"],
+        abstract["min_at_lever"],
+        "lanes",
+    )
+
+
+# ------------------------------------------------------------ physics presets and stopping
+def test_physics_presets_set_the_options_and_explicit_options_win():
+    from pimbot_rl.envs.bullet.core import PHYSICS_PRESETS
+
+    v0 = BulletEscapeRoomCore(2, 1, physics="v0")
+    assert (v0.time_step, v0.control_substeps, v0.solver_iterations) == (1 / 20, 1, 10)
+    assert not v0.stop_idle_rooms and v0.world.eager_visuals and v0.max_ticks == 120
+    fast = BulletEscapeRoomCore(2, 1)
+    assert fast.physics == "fast" and fast.stop_idle_rooms and not fast.world.eager_visuals
+    assert fast.time_step == PHYSICS_PRESETS["fast"]["time_step"] and fast.max_ticks == 90
+    mixed = BulletEscapeRoomCore(2, 1, physics="v0", time_step=0.1, control_substeps=2)
+    assert mixed.control_period == pytest.approx(0.2) and mixed.max_ticks == 30 and not mixed.stop_idle_rooms
+    with pytest.raises(ValueError, match="physics must be one of"):
+        BulletEscapeRoomCore(2, 1, physics="slow")
+    with pytest.raises(ValueError, match="stop_idle_rooms must be a bool"):
+        BulletEscapeRoomCore(2, 1, stop_idle_rooms=1)
+
+
+def test_a_room_stops_on_its_own_and_does_not_wait_for_the_batch():
+    # room 0: one short move; room 1: a long one (lever -> door); room 2: nobody moves
+    core = BulletEscapeRoomCore(2, 1)
+    state = core.reset(None, None, CPU, None, torch.Size([3]))
+    state, _ = core.step(state, torch.tensor([[0, 1], [0, 1], [1, 1]]), torch.zeros(3, 2, 2))
+    state, out = core.step(state, torch.tensor([[0, 2], [2, 1], [1, 1]]), torch.zeros(3, 2, 2))
+    info = core.last_step_info
+    ticks = info["room_ticks"]
+    assert ticks[1] == info["ticks"] and 0 < ticks[0] < ticks[1] - 10 and ticks[2] == 0
+    assert core.world.frozen.tolist() == [True, False, True]  # the last room to finish stays in
+    alone = BulletEscapeRoomCore(2, 1)
+    s = alone.reset(None, None, CPU, None, torch.Size([]))
+    s, _ = alone.step(s, torch.tensor([0, 1]), torch.zeros(2, 2))
+    s, one = alone.step(s, torch.tensor([0, 2]), torch.zeros(2, 2))
+    # the short room's result is the one it has alone (no other room's ticks in it)
+    assert torch.equal(state["pose"][0], s["pose"])
+    assert torch.equal(out.extras[keys.ENERGY][0], one.extras[keys.ENERGY])
+    # frozen rooms are thawed when their robots drive again, and they drive as before
+    state, out = core.step(state, torch.tensor([[1, 1], [1, 1], [2, 0]]), torch.zeros(3, 2, 2))
+    assert state["position"].tolist() == [[1, 1], [1, 1], [2, 0]] and not out.extras[keys.BLOCKED].any()
+
+
+def test_v0_drives_every_room_until_the_whole_batch_has_settled():
+    core = BulletEscapeRoomCore(2, 1, physics="v0")
+    state = core.reset(None, None, CPU, None, torch.Size([2]))
+    state, _ = core.step(state, torch.tensor([[0, 1], [0, 2]]), torch.zeros(2, 2, 2))
+    assert (core.last_step_info["room_ticks"] == core.last_step_info["ticks"]).all()
+    assert not core.world.frozen.any()
+
+
+def test_step_live_skips_the_rooms_whose_episode_has_ended():
+    core = BulletEscapeRoomCore(2, 1)
+    state = core.reset(None, None, CPU, None, torch.Size([2]))
+    action = torch.tensor([[0, 2], [0, 2]])
+    pose = state["pose"].clone()
+    state, out = core.step_live(state, action, torch.zeros(2, 2, 2), torch.tensor([True, False]))
+    assert state["position"].tolist() == [[0, 2], [1, 1]]  # room 1 counts as everyone staying
+    assert out.reward.tolist() == [[-1.0, 10.0], [0.0, 0.0]]
+    assert torch.equal(state["pose"][1], pose[1]) and (out.extras[keys.ENERGY][1] == 0).all()
+    assert not out.extras[keys.BLOCKED].any() and core.last_step_info["room_ticks"][1] == 0
+    # the default core (and v0) steps every room
+    v0 = BulletEscapeRoomCore(2, 1, physics="v0")
+    s = v0.reset(None, None, CPU, None, torch.Size([2]))
+    s, _ = v0.step_live(s, action, torch.zeros(2, 2, 2), torch.tensor([True, False]))
+    assert s["position"].tolist() == [[0, 2], [0, 2]]
+
+
+def test_trainer_rollouts_do_not_drive_the_rooms_of_ended_episodes():
+    from pimbot_rl.modules.lio import PolicyNet
+    from pimbot_rl.rng import SeedStreams
+    from pimbot_rl.trainers.rollout import rollout
+
+    core = BulletEscapeRoomCore(2, 1)
+    policy = PolicyNet(core.obs_dim, core.n_actions, 2, [8], (2,), epsilon=0.0)
+    with torch.no_grad():  # a policy that always plays lever / door: every episode ends at step 1
+        policy.parameter_list()[-1].copy_(torch.tensor([[60.0, 0.0, 0.0], [0.0, 0.0, 60.0]]).expand(2, 2, 3))
+    td = rollout(core, policy, None, (2, 3), SeedStreams([0, 1], torch.device("cpu")), epsilon=0.0)
+    assert td["next", keys.TERMINATED][:, :, 0].all()
+    assert td.shape[-1] == 1  # nothing ran after the episodes ended
+
+
 # ----------------------------------------------------------------- rendering and video
 def test_render_returns_an_rgb_frame():
     env = BulletEscapeRoomEnv(2, 1, batch_size=(2,))
@@ -274,6 +377,17 @@ def test_render_returns_an_rgb_frame():
     assert frame.std() > 10  # not a blank image
     with pytest.raises(IndexError):
         env.render(room=2)
+
+
+def test_lazy_visuals_render_the_same_frames_as_eager_ones():
+    frames = []
+    for eager in (True, False):
+        env = BulletEscapeRoomEnv(2, 1, batch_size=(2,), eager_visuals=eager)
+        td = env.reset()
+        _act(env, td, [[0, 2], [1, 1]])  # room 0's door opens before the first render
+        frames.append(np.stack([env.render(room=r, width=64, height=48) for r in (0, 1)]))
+    np.testing.assert_array_equal(frames[0], frames[1])
+    assert np.abs(frames[0][0].astype(int) - frames[0][1].astype(int)).sum() > 0  # open vs closed door
 
 
 def test_record_episode_writes_a_gif(tmp_path):
