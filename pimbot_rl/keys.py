@@ -46,6 +46,8 @@ ENERGY = (AGENTS, "energy")
 DISTANCE = (AGENTS, "distance")
 #: ``[*B, N, 1]`` bool — the robot's target zone was not reached this step (blocked).
 BLOCKED = (AGENTS, "blocked")
+#: ``[*B, N, 1]`` bool — the robot came within contact range of another robot or a wall this step.
+COLLIDED = (AGENTS, "collided")
 
 DONE = "done"
 TERMINATED = "terminated"

@@ -81,7 +81,7 @@ def test_check_env_specs(batch_size):
 def test_same_keys_and_shapes_as_the_abstract_env_plus_the_robot_extras():
     env = BulletEscapeRoomEnv(3, 2, batch_size=(2,))
     ref = EscapeRoomEnv(3, 2, batch_size=(2,))
-    extra = {keys.ENERGY, keys.DISTANCE, keys.BLOCKED}
+    extra = {keys.ENERGY, keys.DISTANCE, keys.BLOCKED, keys.COLLIDED}
     obs_keys = set(env.full_observation_spec.keys(True, True))
     assert obs_keys == set(ref.full_observation_spec.keys(True, True)) | extra
     for key in ref.full_observation_spec.keys(True, True):
@@ -147,9 +147,10 @@ def test_robots_that_cross_paths_collide_in_the_triangle_layout():
     core = BulletEscapeRoomCore(2, 1, layout="triangle")
     state = core.reset(None, None, CPU, None, torch.Size([2]))
     # room 0: robot 0 (left) to the door (right), robot 1 (right) to the lever: paths cross.
-    state, _ = core.step(state, torch.tensor([[2, 0], [0, 2]]), torch.zeros(2, 2, 2))
+    state, out = core.step(state, torch.tensor([[2, 0], [0, 2]]), torch.zeros(2, 2, 2))
     collided = core.last_step_info["collided"].reshape(2, 2)
     assert collided[0].all() and not collided[1].any()
+    assert torch.equal(out.extras[keys.COLLIDED].reshape(2, 2), torch.as_tensor(collided))
 
 
 def test_lanes_layout_never_collides():

@@ -23,8 +23,10 @@ Door                   open iff at least M robots *reached* the lever on this st
 Episode end            as in EscapeRoomEnv (terminated / truncated at ``max_steps``)
 Extras                 those of EscapeRoomEnv (``position``, ``total_given``,
                        ``door_open``) plus ``("agents", "energy")`` ``[*B, N, 1]`` (J),
-                       ``("agents", "distance")`` ``[*B, N, 1]`` (m) and
-                       ``("agents", "blocked")`` ``[*B, N, 1]`` bool
+                       ``("agents", "distance")`` ``[*B, N, 1]`` (m),
+                       ``("agents", "blocked")`` ``[*B, N, 1]`` bool (target zone missed)
+                       and ``("agents", "collided")`` ``[*B, N, 1]`` bool (came within
+                       contact range of a robot or wall)
 =====================  ==========================================================
 
 One env step
@@ -42,8 +44,8 @@ Collisions
     driving in its own lane) the robots of a room never touch, so the game is exactly the
     abstract one; ``layout="triangle"`` (start at the bottom, lever and door in the top
     corners, slots in rows) makes paths cross, and robots collide and sometimes block each
-    other. :attr:`BulletEscapeRoomCore.last_step_info` says which robots came within contact
-    range of another robot or a wall during the last step.
+    other. ``("agents", "collided")`` (and :attr:`BulletEscapeRoomCore.last_step_info`) says
+    which robots came within contact range of another robot or a wall during the step.
 
 Physics
     Time step 1/15 s (control at the same rate), 10 solver iterations, robots at up to
@@ -75,7 +77,8 @@ Modules
 
 Version History:
     * v1: physics presets (``physics="fast"``, the default: 15 Hz, rooms stop on their own;
-      ``"v0"``: the first release's settings), ``step_live``, lazy visuals.
+      ``"v0"``: the first release's settings), ``step_live``, lazy visuals, the ``collided``
+      extra, top-down labelled recordings.
     * v0: first release.
 """
 

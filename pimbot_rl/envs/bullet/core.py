@@ -299,6 +299,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         out.extras[keys.ENERGY] = per_agent(energy, torch.float32)
         out.extras[keys.DISTANCE] = per_agent(distance, torch.float32)
         out.extras[keys.BLOCKED] = per_agent(reached != target, torch.bool)
+        out.extras[keys.COLLIDED] = per_agent(self.last_step_info["collided"], torch.bool)
         return new_state, out
 
     # -------------------------------------------------------------- extras
@@ -310,6 +311,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
             keys.ENERGY: Unbounded(shape=(n, 1), dtype=torch.float32),
             keys.DISTANCE: Unbounded(shape=(n, 1), dtype=torch.float32),
             keys.BLOCKED: Categorical(2, shape=(n, 1), dtype=torch.bool),
+            keys.COLLIDED: Categorical(2, shape=(n, 1), dtype=torch.bool),
         }
 
     def initial_extras(self, state: State) -> dict:
@@ -319,6 +321,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         extras[keys.ENERGY] = zeros
         extras[keys.DISTANCE] = zeros.clone()
         extras[keys.BLOCKED] = torch.zeros_like(zeros, dtype=torch.bool)
+        extras[keys.COLLIDED] = torch.zeros_like(zeros, dtype=torch.bool)
         return extras
 
     # ------------------------------------------------------------ rendering
