@@ -391,6 +391,20 @@ def test_lazy_visuals_render_the_same_frames_as_eager_ones():
     assert np.abs(frames[0][0].astype(int) - frames[0][1].astype(int)).sum() > 0  # open vs closed door
 
 
+def test_top_down_pixels_of_a_robot_are_where_the_frame_shows_it():
+    env = BulletEscapeRoomEnv(2, 1, batch_size=(2,), layout="triangle")
+    env.reset()
+    world = env.core.world
+    frame = env.render(room=1, width=160, height=120, top_down=True)
+    poses = world.local_poses()[1]
+    for u, v in world.pixels(1, poses[:, :2], 160, 120, top_down=True, z=0.11).round().astype(int):
+        r, g, b = frame[v, u].astype(int)
+        assert b > r + 60 and b > g + 30  # the robot's blue body (URDF colour 0.15 0.35 0.85)
+    # the zones' centres: lever red, door green
+    (lu, lv), (du, dv) = world.pixels(1, env.core.layout.zone_centre[[0, 2]], 160, 120, top_down=True)
+    assert frame[int(lv), int(lu)].argmax() == 0 and frame[int(dv), int(du)].argmax() == 1
+
+
 def test_record_episode_writes_a_gif(tmp_path):
     import imageio.v3 as iio
 

@@ -325,9 +325,11 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         return extras
 
     # ------------------------------------------------------------ rendering
-    def render(self, room: int = 0, width: int = 320, height: int = 240) -> np.ndarray:
+    def render(
+        self, room: int = 0, width: int = 320, height: int = 240, top_down: bool = False
+    ) -> np.ndarray:
         """RGB ``uint8`` frame ``(height, width, 3)`` of room ``room`` (TinyRenderer, headless)."""
-        return self.world.render(room, width, height)
+        return self.world.render(room, width, height, top_down)
 
     def close(self) -> None:
         """Disconnect the pybullet client (a later reset reconnects)."""

@@ -337,7 +337,37 @@ class BulletWorld:
             self.client.changeVisualShape(self._door_bodies[b], -1, rgbaColor=colour)
             self._door_shown[b] = now_open
 
-    def render(self, room: int = 0, width: int = 320, height: int = 240) -> np.ndarray:
+    def camera(self, room: int, width: int, height: int, top_down: bool = False) -> tuple[list, list]:
+        """pybullet's ``(view, projection)`` matrices of the camera that films room ``room``.
+
+        ``top_down``: straight down from above the room's centre, the whole room (walls and
+        door) in the frame, +y up; otherwise an oblique view from the start side.
+        """
+        c = self.client
+        hx, hy = self.layout.half_size
+        ox, oy = self.origin[room]
+        aspect = width / height
+        if top_down:
+            fov = 40.0
+            margin = 2 * WALL_THICKNESS + 0.05
+            height_m = max(hy + margin, (hx + margin) / aspect) / math.tan(math.radians(fov / 2))
+            view = c.computeViewMatrix([ox, oy, height_m], [ox, oy, 0.0], [0.0, 1.0, 0.0])
+        else:
+            fov = 50.0
+            view = c.computeViewMatrixFromYawPitchRoll(
+                cameraTargetPosition=[ox, oy - 0.1 * hy, 0.0],
+                distance=1.25 * max(hx / aspect, hy) + 0.9,
+                yaw=0,
+                pitch=-62,
+                roll=0,
+                upAxisIndex=2,
+            )
+        proj = c.computeProjectionMatrixFOV(fov=fov, aspect=aspect, nearVal=0.05, farVal=30.0)
+        return view, proj
+
+    def render(
+        self, room: int = 0, width: int = 320, height: int = 240, top_down: bool = False
+    ) -> np.ndarray:
         """RGB ``uint8`` frame ``(height, width, 3)`` of room ``room`` (TinyRenderer, headless)."""
         if self.client is None:
             raise RuntimeError("the world is built on the first reset; reset before rendering")
@@ -345,22 +375,25 @@ class BulletWorld:
             raise IndexError(f"room must be in [0, {self.n_rooms}), got {room}")
         if not self._door_bodies:
             self._build_visuals()
-        c = self.client
-        hx, hy = self.layout.half_size
-        ox, oy = self.origin[room]
-        view = c.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=[ox, oy - 0.1 * hy, 0.0],
-            distance=1.25 * max(hx / (width / height), hy) + 0.9,
-            yaw=0,
-            pitch=-62,
-            roll=0,
-            upAxisIndex=2,
-        )
-        proj = c.computeProjectionMatrixFOV(fov=50, aspect=width / height, nearVal=0.05, farVal=30.0)
-        _, _, rgba, _, _ = c.getCameraImage(
+        view, proj = self.camera(room, width, height, top_down)
+        _, _, rgba, _, _ = self.client.getCameraImage(
             width, height, view, proj, renderer=pybullet.ER_TINY_RENDERER, shadow=0
         )
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
+
+    def pixels(
+        self, room: int, local: np.ndarray, width: int, height: int, top_down: bool = False, z: float = 0.0
+    ) -> np.ndarray:
+        """Pixel ``(column, row)`` ``[..., 2]`` of room-local floor points ``local`` ``[..., 2]``
+        (at height ``z``) in the frame :meth:`render` makes with the same arguments."""
+        view, proj = self.camera(room, width, height, top_down)
+        # pybullet's matrices are column-major
+        m = np.asarray(proj, dtype=float).reshape(4, 4).T @ np.asarray(view, dtype=float).reshape(4, 4).T
+        pts = np.asarray(local, dtype=float) + self.origin[room]
+        hom = np.concatenate([pts, np.full((*pts.shape[:-1], 1), z), np.ones((*pts.shape[:-1], 1))], -1)
+        clip = hom @ m.T
+        ndc = clip[..., :2] / clip[..., 3:4]
+        return np.stack([(ndc[..., 0] + 1) / 2 * width, (1 - ndc[..., 1]) / 2 * height], -1)
 
     def close(self) -> None:
         """Disconnect the pybullet client (a later :meth:`build` reconnects)."""
