@@ -185,6 +185,10 @@ class TrainConfig:
     """torch device"""
     eval_video: bool = False
     """robot rooms: log one evaluation episode as a video"""
+    init_from: str | None = None
+    """a run directory (or checkpoint file) whose trained weights start this run instead of the
+    seeds' random ones: same game, agents, networks and seeds, any env of that game (fine-tune a
+    policy of the abstract room on robots); the run counts its own episodes from 0"""
 
     # ----------------------------------------------------------------- helpers
     @property
@@ -301,6 +305,8 @@ class TrainConfig:
             value = getattr(e, name)
             if not isinstance(value, dict) or any(not isinstance(k, str) for k in value):
                 raise ConfigError(f"env.{name}: expected a mapping with string keys, got {value!r}")
+        if self.init_from is not None and (not isinstance(self.init_from, str) or not self.init_from):
+            raise ConfigError(f"init_from: expected a run directory or checkpoint path, got {self.init_from!r}")
         _choice("algorithm.name", a.name, ALGORITHMS)
         _choice("algorithm.lookahead_mode", a.lookahead_mode, LOOKAHEAD_MODES)
         _choice("algorithm.incentive_update", a.incentive_update, ("own", "coupled"))

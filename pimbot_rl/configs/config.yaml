@@ -40,6 +40,9 @@ threads: 1
 device: cpu
 # robot rooms: record one evaluation episode as a video at the end
 eval_video: false
+# start from the trained weights of this run directory (same game, agents, networks and seeds;
+# any env of the game, e.g. fine-tune an abstract-room policy with env=bullet_er_2_1)
+init_from: null
 
 hydra:
   run:

@@ -7,6 +7,8 @@
 * :func:`restore_weights` (``pimbot-rl evaluate``) takes what a policy *is*: the weights, the
   transforms' state and the episode, into a trainer that may play another env of the same
   game (a transfer to the robot room), with other evaluation settings.
+* :func:`init_weights` (``init_from=``) starts a fresh run from another run's weights: those of
+  :func:`restore_weights`, with the episode count back at 0 (fine-tuning on robots).
 
 Both check every parameter's shape and finiteness, and turn any damage into a
 :class:`~pimbot_rl.trainers.io.CheckpointError` that names the source and the problem. Files
@@ -101,6 +103,28 @@ def restore_weights(
         path = path / "checkpoint.pt" if path.is_dir() else path
         state, name = rio.load_checkpoint(path), source or str(path)
     return _usable(name, lambda: _restore_weights(trainer, state, name, transforms))
+
+
+def init_weights(trainer: Trainer, checkpoint: str | os.PathLike) -> TrainConfig:
+    """Start ``trainer``'s fresh run from the weights of ``checkpoint`` (a file or run directory).
+
+    The checkpoint must hold the same game, agents, networks and seeds (:data:`WEIGHT_FIELDS`);
+    the transforms' state comes along when the run has the same manipulation, defence and
+    adversary (:data:`TRANSFORM_FIELDS`). Optimiser moments and random streams stay the
+    trainer's own, and its episode stays 0: ε and the scheduled manipulations follow this
+    run's own schedule. Returns the configuration that wrote the checkpoint.
+
+    Raises:
+        CheckpointError: as :func:`restore_weights`.
+    """
+    path = Path(checkpoint)
+    path = path / "checkpoint.pt" if path.is_dir() else path
+    state = rio.load_checkpoint(path)
+    saved = _usable(str(path), lambda: TrainConfig.from_dict(state["config"]))
+    same_transforms = all(get(saved) == get(trainer.cfg) for get in TRANSFORM_FIELDS.values())
+    restore_weights(trainer, state, source=str(path), transforms=same_transforms)
+    trainer.episode = 0
+    return saved
 
 
 def _usable(source: str, load: Callable[[], Any]) -> Any:

@@ -308,6 +308,8 @@ class Trainer:
         try:
             try:
                 self._write_status("running", pid=os.getpid())
+                if cfg.init_from is not None and self.last_checkpoint_episode is None:  # fresh, not resumed
+                    checkpoint_api.init_weights(self, cfg.init_from)
                 self._loop()
             except KeyboardInterrupt:
                 if stop.signum is None:

@@ -107,3 +107,45 @@ def test_evaluate_refuses_the_checkpoint_of_another_run(trained, make_cfg, capsy
         SystemExit, match=r"pimbot-rl: error: .*checkpoint\.pt holds the weights of another model: seeds"
     ):
         cmd_evaluate([str(trained.run_dir), "--checkpoint", str(other.run_dir / "checkpoint.pt")])
+
+
+# ------------------------------------------------------------------- init_from (fine-tuning)
+def _frozen(**kw):
+    """A learner that does not move its weights (every learning rate 0)."""
+    return AlgorithmConfig(lr_actor=0.0, lr_incentive=0.0, lr_cost=0.0, **kw)
+
+
+def test_init_from_starts_a_fresh_run_from_another_runs_weights(trained, tmp_path):
+    cfg = _cfg(tmp_path / "ft", algorithm=_frozen(), init_from=str(trained.run_dir), episodes=3)
+    ft = Trainer(cfg)
+    out = ft.train()
+    assert out["episode"] == 3  # its own episode count, from 0
+    for net in ("policy", "incentive"):
+        for a, b in zip(getattr(ft, net).parameter_list(), getattr(trained, net).parameter_list()):
+            assert torch.equal(a, b)  # nothing learnt (lr 0): still the source's weights
+    assert load_checkpoint(ft.run_dir / "checkpoint.pt")["config"]["init_from"] == str(trained.run_dir)
+    # a resumed run continues from its own checkpoint and does not load init_from again
+    ft.policy.parameter_list()[0].data.add_(1.0)
+    ft.save_checkpoint()
+    again = Trainer(
+        _cfg(tmp_path / "ft", algorithm=_frozen(), init_from=str(trained.run_dir), episodes=6, resume=True)
+    )
+    again.train()
+    assert torch.equal(again.policy.parameter_list()[0], trained.policy.parameter_list()[0] + 1.0)
+
+
+def test_init_from_takes_an_abstract_room_policy_to_the_robot_room(trained, tmp_path):
+    pytest.importorskip("pybullet")
+    robots = EnvConfig(name="bullet_er_2_1", kind="bullet_escape_room", options={"layout": "triangle"})
+    cfg = _cfg(tmp_path / "robots", env=robots, init_from=str(trained.run_dir), episodes=2, eval_every=2)
+    ft = Trainer(cfg)
+    out = ft.train()
+    assert out["episode"] == 2 and len(out["final"]["energy_0"]) == 2  # robot metrics, per seed
+    ft.core.close()
+
+
+def test_init_from_refuses_weights_of_another_model(trained, tmp_path):
+    cfg = _cfg(tmp_path / "other", seed=4, init_from=str(trained.run_dir))
+    with pytest.raises(CheckpointError, match=r"seeds is \[0, 1\] there, \[4, 5\] here"):
+        Trainer(cfg).train()
+    assert (tmp_path / "other" / "status.json").read_text().count('"failed"') == 1
