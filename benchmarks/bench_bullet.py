@@ -34,6 +34,7 @@ Usage::
     python benchmarks/bench_bullet.py                      # v0 vs fast, ER(2,1) and ER(4,2), B = 1, 8
     python benchmarks/bench_bullet.py --accuracy --physics v0 fast "fast,control_substeps=1"
     python benchmarks/bench_bullet.py --rooms 4,3 --batch-sizes 1 --layout triangle
+    PYTHONPATH=OLD_CHECKOUT python benchmarks/bench_bullet.py --physics default   # an older version
 """
 
 from __future__ import annotations
@@ -71,9 +72,11 @@ class _Timer:
 
 
 def parse_setting(spec: str) -> tuple[str, dict]:
-    """``"fast,control_substeps=1"`` -> ``("fast,control_substeps=1", {"physics": "fast", ...})``."""
+    """``"fast,control_substeps=1"`` -> ``("fast,control_substeps=1", {"physics": "fast", ...})``;
+    ``"default"``: the constructor's defaults (also for code without presets, e.g. an older
+    checkout on ``PYTHONPATH``)."""
     name, *overrides = spec.split(",")
-    options: dict = {"physics": name}
+    options: dict = {} if name == "default" else {"physics": name}
     for o in overrides:
         k, _, v = o.partition("=")
         options[k.strip()] = ast.literal_eval(v.strip())
@@ -252,7 +255,12 @@ def accuracy(args, settings: list[tuple[str, dict]]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--physics", nargs="+", default=["v0", "fast"], help="settings, the reference first")
+    parser.add_argument(
+        "--physics",
+        nargs="+",
+        default=["v0", "fast"],
+        help="settings (PRESET[,option=value...]), the reference first",
+    )
     parser.add_argument(
         "--rooms",
         nargs="+",
