@@ -155,6 +155,7 @@ def build_report(
     preamble: Sequence[str] = (),
     learner: str | None = None,
     extra_roots: Sequence[str | Path] = (),
+    appendix: Sequence[str] = (),
 ) -> tuple[Path, list[Claim], list[RunRecord]]:
     """Write ``report_dir/REPORT.md`` and ``report_dir/figures/*.png`` from the runs under ``root``.
 
@@ -168,6 +169,8 @@ def build_report(
             ``figures/<learner>/`` when there are several).
         extra_roots: roots of grids with other seed counts; the report then shows their
             verdicts next to its own for the claims that are close (:func:`seed_comparison`).
+        appendix: more sections (Markdown lines) after the grid's, e.g. the robot room's
+            (:func:`~pimbot_rl.experiments.report.robots.robot_section`).
 
     Returns:
         ``(path of REPORT.md, claims, runs found)``; with several learners the claims of all.
@@ -205,6 +208,7 @@ def build_report(
             body, cl = _sections(tl, report_dir, sub, update, extra, h)
             lines += body
             claims += cl
+    lines += list(appendix)
     if bad:
         lines += ["## Runs that did not complete", ""]
         lines += [f"- `{_rel(r.path, root)}`: {r.status} {r.detail}".rstrip() for r in bad]
