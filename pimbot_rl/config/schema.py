@@ -306,7 +306,9 @@ class TrainConfig:
             if not isinstance(value, dict) or any(not isinstance(k, str) for k in value):
                 raise ConfigError(f"env.{name}: expected a mapping with string keys, got {value!r}")
         if self.init_from is not None and (not isinstance(self.init_from, str) or not self.init_from):
-            raise ConfigError(f"init_from: expected a run directory or checkpoint path, got {self.init_from!r}")
+            raise ConfigError(
+                f"init_from: expected a run directory or checkpoint path, got {self.init_from!r}"
+            )
         _choice("algorithm.name", a.name, ALGORITHMS)
         _choice("algorithm.lookahead_mode", a.lookahead_mode, LOOKAHEAD_MODES)
         _choice("algorithm.incentive_update", a.incentive_update, ("own", "coupled"))

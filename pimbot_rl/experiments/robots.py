@@ -81,6 +81,7 @@ class TransferResult:
 
     @property
     def n_agents(self) -> int:
+        """Agents of the room."""
         return sum(1 for k in self.robots if k.startswith("energy_"))
 
 
@@ -136,8 +137,10 @@ def _trainer(run_dir: Path, env: dict[str, Any], n_eval: int, out_dir: Path):
 
 
 def _evaluate(trainer) -> tuple[Any, dict[str, list[float]]]:
-    """The rollout and per-seed metrics of one evaluation (what ``Trainer.evaluate`` runs, with
-    every extra of the core recorded)."""
+    """The rollout and per-seed metrics of one evaluation.
+
+    What ``Trainer.evaluate`` runs, with every extra of the core recorded.
+    """
     from pimbot_rl.trainers.metrics import episode_metrics
     from pimbot_rl.trainers.rollout import rollout
 
@@ -250,10 +253,10 @@ def run_transfers(
     evaluate: bool = True,
     log=print,
 ) -> tuple[list[TransferResult], list[str]]:
-    """Every complete grid run of :data:`ROBOT_ENVS` in every layout: evaluated, or reused from
-    ``robots_dir`` when the cached result is of the same checkpoint and settings.
+    """Every complete grid run of :data:`ROBOT_ENVS` in every layout, on robots.
 
-    With ``evaluate=False`` only cached results are read. Returns the results and the jobs
+    Each is evaluated, or reused from ``robots_dir`` when the cached result is of the same
+    checkpoint and settings. With ``evaluate=False`` only cached results are read. Returns the results and the jobs
     the grid misses.
     """
     robots_dir = Path(robots_dir)
@@ -310,8 +313,10 @@ def record_gif(
     width: int = 320,
     height: int = 240,
 ) -> Path:
-    """Film one evaluation episode of seed ``seed_index`` of the run in its robot room (top-down,
-    zones named, agents numbered) to ``path`` (a GIF)."""
+    """Film one evaluation episode of seed ``seed_index`` of the run in its robot room.
+
+    Top-down, zones named, agents numbered; written to ``path`` (a GIF).
+    """
     from pimbot_rl.envs.bullet import record_episode
     from pimbot_rl.envs.registry import make_env
     from pimbot_rl.trainers.callbacks import seed_policy
@@ -345,10 +350,10 @@ def robot_report(
     h: str = "##",
     log=print,
 ) -> list[str]:
-    """Evaluate (or reuse) every grid run on robots, film the ER(2,1) conditions, and return the
-    report's robot section; also writes it alone to ``report_dir/ROBOTS.md``.
+    """The report's robot section: every grid run on robots, and the ER(2,1) conditions filmed.
 
-    GIFs go to ``report_dir/figures/robots/<condition>.gif`` (made once; delete one to remake it).
+    Evaluates (or reuses) every grid run on robots and returns the section's lines; also
+    writes it alone to ``report_dir/ROBOTS.md``. GIFs go to ``report_dir/figures/robots/<condition>.gif`` (made once; delete one to remake it).
     """
     from pimbot_rl.experiments.report.robots import robot_section
 

@@ -115,8 +115,8 @@ def _frozen(**kw):
     return AlgorithmConfig(lr_actor=0.0, lr_incentive=0.0, lr_cost=0.0, **kw)
 
 
-def test_init_from_starts_a_fresh_run_from_another_runs_weights(trained, tmp_path):
-    cfg = _cfg(tmp_path / "ft", algorithm=_frozen(), init_from=str(trained.run_dir), episodes=3)
+def test_init_from_starts_a_fresh_run_from_another_runs_weights(trained, make_cfg):
+    cfg = make_cfg("ft", algorithm=_frozen(), init_from=str(trained.run_dir), episodes=3)
     ft = Trainer(cfg)
     out = ft.train()
     assert out["episode"] == 3  # its own episode count, from 0
@@ -128,24 +128,24 @@ def test_init_from_starts_a_fresh_run_from_another_runs_weights(trained, tmp_pat
     ft.policy.parameter_list()[0].data.add_(1.0)
     ft.save_checkpoint()
     again = Trainer(
-        _cfg(tmp_path / "ft", algorithm=_frozen(), init_from=str(trained.run_dir), episodes=6, resume=True)
+        make_cfg("ft", algorithm=_frozen(), init_from=str(trained.run_dir), episodes=6, resume=True)
     )
     again.train()
     assert torch.equal(again.policy.parameter_list()[0], trained.policy.parameter_list()[0] + 1.0)
 
 
-def test_init_from_takes_an_abstract_room_policy_to_the_robot_room(trained, tmp_path):
+def test_init_from_takes_an_abstract_room_policy_to_the_robot_room(trained, make_cfg):
     pytest.importorskip("pybullet")
     robots = EnvConfig(name="bullet_er_2_1", kind="bullet_escape_room", options={"layout": "triangle"})
-    cfg = _cfg(tmp_path / "robots", env=robots, init_from=str(trained.run_dir), episodes=2, eval_every=2)
+    cfg = make_cfg("robots", env=robots, init_from=str(trained.run_dir), episodes=2, eval_every=2)
     ft = Trainer(cfg)
     out = ft.train()
     assert out["episode"] == 2 and len(out["final"]["energy_0"]) == 2  # robot metrics, per seed
     ft.core.close()
 
 
-def test_init_from_refuses_weights_of_another_model(trained, tmp_path):
-    cfg = _cfg(tmp_path / "other", seed=4, init_from=str(trained.run_dir))
+def test_init_from_refuses_weights_of_another_model(trained, make_cfg, tmp_path):
+    cfg = make_cfg("other", seed=4, init_from=str(trained.run_dir))
     with pytest.raises(CheckpointError, match=r"seeds is \[0, 1\] there, \[4, 5\] here"):
         Trainer(cfg).train()
     assert (tmp_path / "other" / "status.json").read_text().count('"failed"') == 1

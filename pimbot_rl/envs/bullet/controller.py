@@ -57,8 +57,11 @@ class DriveSettings(Protocol):
 
 
 class _Robot:
-    """One robot's controller state during a :func:`drive` (plain floats: a robot's tick is a
-    few dozen scalar operations, which Python does faster than numpy on arrays of a few)."""
+    """One robot's controller state during a :func:`drive`.
+
+    Plain floats: a robot's tick is a few dozen scalar operations, which Python does faster
+    than numpy on arrays of a few.
+    """
 
     __slots__ = (
         "arrived",

@@ -47,8 +47,10 @@ class BulletEscapeRoomEnv(EscapeRoomEnv):
     def render(
         self, room: int = 0, width: int = 320, height: int = 240, top_down: bool = False
     ) -> np.ndarray:
-        """RGB ``uint8`` frame ``(height, width, 3)`` of room ``room`` (flat index), seen
-        from above (``top_down``) or obliquely from the start side."""
+        """RGB ``uint8`` frame ``(height, width, 3)`` of room ``room`` (flat index).
+
+        Seen from above (``top_down``) or obliquely from the start side.
+        """
         return self.core.render(room, width, height, top_down)
 
     def close(self, *, raise_if_closed: bool = True) -> None:

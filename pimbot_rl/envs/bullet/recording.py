@@ -119,8 +119,11 @@ def record_episode(
 
 
 def label_frame(core: Any, room: int, frame: np.ndarray, top_down: bool = True) -> np.ndarray:
-    """``frame`` (a :meth:`~.core.BulletEscapeRoomCore.render` of ``room``) with the zones'
-    names and each robot's agent index (at its current position) written on it."""
+    """``frame`` with the zones' names and each robot's agent index written on it.
+
+    ``frame`` is a :meth:`~.core.BulletEscapeRoomCore.render` of ``room``; the indices go
+    where the robots are now.
+    """
     from PIL import Image, ImageDraw, ImageFont
 
     height, width = frame.shape[:2]

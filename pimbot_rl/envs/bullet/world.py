@@ -312,8 +312,7 @@ class BulletWorld:
                     set_mask(body, link, group, mask)
 
     def read_poses(self, bodies: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """World ``xy`` ``[R, 2]`` and ``yaw`` ``[R]`` of ``bodies`` (default: every robot,
-        R = rooms x N)."""
+        """World ``xy`` ``[R, 2]`` and ``yaw`` ``[R]`` of ``bodies`` (default: every robot, R = rooms x N)."""
         raw = np.array([p + q for p, q in map(self.get_pose, self.robot_ids if bodies is None else bodies)])
         # Yaw of a robot that stays upright (|roll|, |pitch| < 0.02 rad): the heading error
         # of ignoring the tilt is second order in it.
@@ -338,7 +337,7 @@ class BulletWorld:
             self._door_shown[b] = now_open
 
     def camera(self, room: int, width: int, height: int, top_down: bool = False) -> tuple[list, list]:
-        """pybullet's ``(view, projection)`` matrices of the camera that films room ``room``.
+        """The ``(view, projection)`` matrices (pybullet's) of the camera that films room ``room``.
 
         ``top_down``: straight down from above the room's centre, the whole room (walls and
         door) in the frame, +y up; otherwise an oblique view from the start side.
@@ -384,8 +383,11 @@ class BulletWorld:
     def pixels(
         self, room: int, local: np.ndarray, width: int, height: int, top_down: bool = False, z: float = 0.0
     ) -> np.ndarray:
-        """Pixel ``(column, row)`` ``[..., 2]`` of room-local floor points ``local`` ``[..., 2]``
-        (at height ``z``) in the frame :meth:`render` makes with the same arguments."""
+        """Pixel ``(column, row)`` ``[..., 2]`` of room-local points ``local`` ``[..., 2]``.
+
+        The points are at height ``z``, and the pixels those of the frame :meth:`render` makes
+        with the same arguments.
+        """
         view, proj = self.camera(room, width, height, top_down)
         # pybullet's matrices are column-major
         m = np.asarray(proj, dtype=float).reshape(4, 4).T @ np.asarray(view, dtype=float).reshape(4, 4).T

@@ -99,8 +99,10 @@ def consistency(results: Sequence) -> list[str]:
 
 
 def energy_figure(results: Sequence, path: Path) -> Path | None:
-    """Bars of the energy per agent (mean over seeds and episodes) by condition, one panel per
-    (layout, room)."""
+    """Bars of the energy per agent (mean over seeds and episodes) by condition.
+
+    One panel per (layout, room).
+    """
     if not results:
         return None
     import matplotlib
