@@ -100,6 +100,21 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-defences", action="store_true", help="skip the defence runs")
     p.add_argument("--no-baseline", action="store_true", help="skip the PG baseline run")
     p.add_argument("--report-only", action="store_true", help="only (re)build the report from existing runs")
+    p.add_argument(
+        "--robots",
+        action="store_true",
+        help="also evaluate every trained Escape Room cell (ER(2,1), ER(4,2), ER(4,3)) in its robot room, "
+        "lanes and triangle layouts, 20 episodes per seed, next to the abstract room, and add the section "
+        "(table, energy figure, one GIF per ER(2,1) condition) to the report; with --report-only it "
+        "evaluates an existing grid without training",
+    )
+    p.add_argument(
+        "--robots-dir",
+        default=None,
+        metavar="DIR",
+        help="where the robot-room evaluations are cached, one JSON per cell and layout, reused while the "
+        "checkpoint is the same (default OUT/robots)",
+    )
     p.add_argument("--list", action="store_true", help="print the jobs and exit")
     return p
 
@@ -171,6 +186,8 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         report_dir=args.report_dir,
         extra_seeds=args.extra_seeds,
         report_only=args.report_only,
+        robots=args.robots,
+        robots_dir=args.robots_dir,
     )
     print(f"report: {path}")
     for c in claims:

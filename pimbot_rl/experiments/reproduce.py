@@ -19,7 +19,12 @@ from pimbot_rl.utils import git_commit
 QUICK = {"episodes": 1500, "n_seeds": 3}
 DEFAULT_SEEDS = 10
 #: options of ``reproduce`` whose value is a path: the report shows them as placeholders
-PATH_OPTIONS = {"--out": "OUT", "--report-dir": "REPORT_DIR", "--extra-seeds": "EXTRA"}
+PATH_OPTIONS = {
+    "--out": "OUT",
+    "--report-dir": "REPORT_DIR",
+    "--extra-seeds": "EXTRA",
+    "--robots-dir": "ROBOTS_DIR",
+}
 
 
 def _git_commit() -> str:
@@ -110,6 +115,8 @@ def reproduce(
     report_dir: str | os.PathLike = "report",
     extra_seeds: Sequence[str] = (),
     report_only: bool = False,
+    robots: bool = False,
+    robots_dir: str | os.PathLike | None = None,
 ) -> tuple[Path, list, list[dict]]:
     """Run ``jobs`` under ``root`` (unless ``report_only``), then write the report.
 
@@ -118,8 +125,10 @@ def reproduce(
     its options. With ``launcher="packed"`` the jobs train as packs, one process per room and
     learner (:func:`~pimbot_rl.experiments.grid.run_grid_packed`); with ``"local"`` one
     subprocess per job (:func:`~pimbot_rl.experiments.grid.run_grid`); otherwise one Hydra multirun
-    (:func:`~pimbot_rl.experiments.grid.run_grid_hydra`). Returns the report's path, its claims
-    and the results of the jobs that failed.
+    (:func:`~pimbot_rl.experiments.grid.run_grid_hydra`). With ``robots`` every trained Escape
+    Room cell is also evaluated in the robot room (:func:`~pimbot_rl.experiments.robots.robot_report`,
+    results cached in ``robots_dir``, default ``root/robots``) and the report gets its section.
+    Returns the report's path, its claims and the results of the jobs that failed.
     """
     from pimbot_rl.experiments.grid import incentive_update_of, run_grid, run_grid_hydra, run_grid_packed
     from pimbot_rl.experiments.report import build_report
@@ -198,8 +207,15 @@ def reproduce(
             + ", ".join(f"`{os.path.relpath(Path(d).resolve(), root.resolve())}`" for d in extra_seeds)
             + " (relative to OUT)"
         )
+    appendix: list[str] = []
+    if robots:
+        from pimbot_rl.experiments.robots import robot_report
+
+        appendix = robot_report(
+            root, report_dir, robots_dir if robots_dir is not None else root / "robots", algorithm=algorithm
+        )
     path, claims, _ = build_report(
-        root, report_dir, preamble=preamble, learner=update, extra_roots=extra_seeds
+        root, report_dir, preamble=preamble, learner=update, extra_roots=extra_seeds, appendix=appendix
     )
     if results:
         (Path(report_dir) / "jobs.json").write_text(json.dumps(results, indent=2))

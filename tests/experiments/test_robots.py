@@ -123,3 +123,32 @@ def test_disturbances_count_the_steps_a_block_changed():
         "episodes": 2,
         "success_differs": 1,
     }
+
+
+def test_reproduce_robots_report_only_evaluates_an_existing_grid(grid, tmp_path):
+    from pimbot_rl import cli
+
+    report, cache = tmp_path / "report", tmp_path / "robots"
+    argv = ["reproduce", "--report-only", "--robots", "--out", str(grid), "--report-dir", str(report)]
+    cli.main([*argv, "--robots-dir", str(cache), "--algorithm", "lio", "--rooms", "er_2_1"])
+    text = (report / "REPORT.md").read_text()
+    assert "## The grid's policies on robots" in text and "| ER(2,1) | LIO | triangle |" in text
+    assert "![LIO on robots](figures/robots/none.gif)" in text
+    assert len(list(cache.glob("*.json"))) == 4  # 2 cells x 2 layouts
+    assert not (grid / "robots").exists()  # nothing written into the grid
+
+
+def test_train_init_from_fine_tunes_a_grid_policy_on_robots(grid, tmp_path):
+    from pimbot_rl import cli
+
+    run_dir = tmp_path / "ft"
+    source = grid / "runs" / "er_2_1__none"
+    overrides = [
+        "env=bullet_er_2_1",
+        "env.options.layout=triangle",
+        "n_seeds=2",
+        "episodes=2",
+        "eval_every=2",
+    ]
+    cli.main(["train", *overrides, "n_eval=2", "progress=false", f"run_dir={run_dir}", f"init_from={source}"])
+    assert "energy_0" in (run_dir / "eval.csv").read_text().splitlines()[0]
