@@ -71,6 +71,8 @@ def unpackable_reason(cfg: TrainConfig) -> str | None:
         return "env.randomize=true draws every room's start from one shared generator"
     if cfg.eval_video:
         return "eval_video films one run's seed"
+    if cfg.init_from is not None:
+        return "init_from loads the weights of one run"
     return None
 
 
