@@ -83,8 +83,10 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         slot_spacing: distance between the slots of two robots in a zone (m).
         physics: the preset (:data:`PHYSICS_PRESETS`, ``"fast"`` or ``"v0"``) that gives the
             five options below their values when they are ``None``.
-        time_step: physics time step (s). 1/20 s keeps a parked robot still to ~1 mm per
-            5 s and drives straight to 0.02 rad; 1/15 s does not.
+        time_step: physics time step (s). ``fast``'s 1/15 s changes no outcome of the lanes
+            layout and moves a robot's final position by ~1 cm (median) against v0's 1/20 s;
+            1/10 s changes lanes outcomes (a robot can leave its lane). Parked robots sleep, so
+            they stay still at any time step.
         control_substeps: physics steps per control tick (the controller reads the poses and
             sets the wheel speeds once per tick of ``time_step * control_substeps``).
         stop_idle_rooms: end a room's drive as soon as its robots are all parked or stalled,
