@@ -38,6 +38,10 @@ ACTION_LOG_PROB = (AGENTS, "action_log_prob")
 LEARNING_REWARD = (AGENTS, "learning_reward")
 #: ``[*B, N, 1]`` float — per-agent sign/scale of the policy objective (reverse policy).
 OBJECTIVE_SCALE = (AGENTS, "objective_scale")
+#: ``[*B, N, 1]`` float — the reward each *giver's* incentive objective credits on τ̂ (LIO's
+#: outer step): its own extrinsic reward, unless a learn-time manipulation gives the giver
+#: another objective (a learned incentive attack credits a mix of every agent's reward).
+OUTER_REWARD = (AGENTS, "outer_reward")
 #: ``[*B, N]`` int64 — the action the policy chose before an act-time manipulation.
 INTENDED_ACTION = (AGENTS, "intended_action")
 #: ``[*B, N, 1]`` float — energy a simulated robot spent this step (joules).

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from pimbot_rl.transforms._base import AgentTransform
-from pimbot_rl.transforms.defences import ActionContrastTrust, IncentiveSanityBound
+from pimbot_rl.transforms.defences import ActionContrastTrust, IncentiveSanityBound, OutcomeTrust
+from pimbot_rl.transforms.learned import OBJECTIVES, LearnedIncentive, LearnedPolicy, objective_weights
 from pimbot_rl.transforms.manipulations import (
     BypassPolicy,
     FakeIncentive,
@@ -18,15 +19,20 @@ from pimbot_rl.transforms.registry import DEFENCES, MANIPULATIONS, build_transfo
 __all__ = [
     "DEFENCES",
     "MANIPULATIONS",
+    "OBJECTIVES",
     "ActionContrastTrust",
     "AgentTransform",
     "BypassPolicy",
     "FakeIncentive",
     "IncentiveSanityBound",
+    "LearnedIncentive",
+    "LearnedPolicy",
+    "OutcomeTrust",
     "PartialCommunication",
     "RandomIncentive",
     "ReversePolicy",
     "ScaledIncentive",
     "ToggleBypass",
     "build_transforms",
+    "objective_weights",
 ]

@@ -15,6 +15,11 @@ defence                        threat model
                                *does* is not incentivising, it is injecting reward: constant
                                or random gifts, of any size. Learns per-sender statistics
                                online; needs no R_max.
+:class:`OutcomeTrust`          an adaptive sender that stays in range and *is* action-
+                               contingent, but pays for actions after which the team does
+                               worse (a learned incentive attack). Learns online which of
+                               the receiver's actions precede better team returns; needs the
+                               team's extrinsic rewards.
 =============================  ===========================================================
 """
 
@@ -306,6 +311,200 @@ class ActionContrastTrust(AgentTransform):
             "r_low": self.r_low,
             "r_high": self.r_high,
             "warmup": self.warmup,
+            "n_actions": self.n_actions,
+            "receivers": self.receivers,
+        }
+
+
+_OUTCOME_STATS = ("gift", "value", "action_count", "count")
+
+
+def _team_return_to_go(batch: TensorDictBase, gamma: float, valid: torch.Tensor) -> torch.Tensor:
+    """``[*P, *E, T]`` discounted return-to-go of the team's summed extrinsic reward."""
+    reward = batch.get(("next", *keys.REWARD))  # [*P, *E, T, N, 1]
+    team = reward.squeeze(-1).sum(-1) * valid  # [*P, *E, T]
+    out = torch.zeros_like(team)
+    running = torch.zeros_like(team[..., 0])
+    for t in range(team.shape[-1] - 1, -1, -1):
+        running = team[..., t] + gamma * running * valid[..., t]
+        out[..., t] = running
+    return out
+
+
+class OutcomeTrust(AgentTransform):
+    """Discount a sender whose gifts pay the receiver for actions after which the team does worse.
+
+    A benign LIO sender pays receiver j for the actions that raise *its own* return; in a team
+    task these are the actions after which the team does well. A learned incentive attack pays,
+    inside ``[0, R_max]`` and contingent on j's action, for the actions after which the team does
+    *badly*. Both earlier defences pass it: it is in range (:class:`IncentiveSanityBound`) and it
+    has contrast (:class:`ActionContrastTrust`). This defence asks the question that tells them
+    apart, from the receiver's own data, per (sender i, receiver j) and per action a of j:
+
+    * ``g[i, j, a]``: EMA of what i gave j at the steps where j played a;
+    * ``q[j, a]``: EMA of the team's discounted extrinsic return-to-go from those steps.
+
+    Over the actions j has been seen to play, the *alignment* of sender i is the covariance of
+    i's payment with the team value, per standard deviation of the value:
+
+    .. math::
+        A_{ij} = \\frac{\\mathrm{Cov}_a(g_{ija}, q_{ja})}{\\mathrm{sd}_a(q_{ja})} = \\rho_{ij}\\,\\mathrm{sd}_a(g_{ija}),
+
+    in reward units: how much more i pays for the actions that lead the team one standard
+    deviation higher. The receiver learns from ``r'_{ij} = w_{ij} r_{ij}`` with the trust gate
+    ``w = clip((A + c)/(c - t), 0, 1)``: a sender is trusted fully while ``A >= -t`` and not at
+    all once ``A <= -c`` (``t = tolerance · R_max``, ``c = cutoff · R_max``). Uninformative
+    senders (``A ≈ 0``) keep ``w = 1``, so a benign giver that has not learned yet is not cut
+    off. Statistics are constants for the gradient, per seed, updated from what was actually
+    sent on τ (:meth:`update`); before ``warmup`` observed steps of a receiver nothing changes.
+
+    Threat model: an in-range, action-contingent sender steering the receiver against the team
+    (``learned_incentive`` with ``harm_team`` or ``exploit``). It assumes the receiver observes
+    the team's extrinsic rewards. It does not see harm that is state-dependent within an
+    action (it averages over states), nor an attacker that differentiates through the
+    statistics themselves, and it cannot undo what the adversary does with its own policy.
+
+    Args:
+        rate: EMA rate of the statistics per update.
+        tolerance: ``t / R_max``, the misalignment tolerated in full.
+        cutoff: ``c / R_max``, the misalignment at which a sender is ignored (``> tolerance``).
+        warmup: observed steps of a receiver before the defence acts on it.
+        gamma: discount of the team's return-to-go.
+        r_max: R_max of the game (the scale of ``tolerance`` and ``cutoff``).
+        n_actions: |A| of the game.
+        n_param_dims: leading seed dims of the data (1 in the trainer).
+        receivers: protected receivers (default: everyone).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> action = torch.tensor([[[0, 0]], [[0, 1]]]).repeat(16, 1, 1)  # [E, T=1, N]
+        >>> inc = torch.zeros(32, 1, 2, 2)
+        >>> inc[..., 0, 1] = 2.0 * (action[..., 1] == 1)  # agent 0 pays agent 1 for action 1 ...
+        >>> reward = torch.zeros(32, 1, 2, 1)
+        >>> reward[..., 0] = 5.0 * (action[..., 1:] == 0)  # ... after which the team gets nothing
+        >>> t = OutcomeTrust(warmup=1, n_actions=2)
+        >>> t.update(TensorDict({("agents", "incentive"): inc, ("agents", "action"): action,
+        ...                      ("next", "agents", "reward"): reward}, [32, 1]))
+        >>> t.trust().tolist()  # row = sender: 0's gifts to 1 are ignored, 1's are trusted
+        [[1.0, 0.0], [1.0, 1.0]]
+    """
+
+    stage = "learn"
+    adversarial = False
+
+    def __init__(
+        self,
+        rate: float = 0.05,
+        tolerance: float = 0.05,
+        cutoff: float = 0.15,
+        warmup: int = 20,
+        gamma: float = 0.99,
+        r_max: float = 2.0,
+        n_actions: int = 3,
+        n_param_dims: int = 0,
+        receivers: Sequence[int] | None = None,
+        *,
+        in_keys: Sequence[NestedKey] = (keys.INCENTIVE,),
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        super().__init__(None, in_keys=in_keys, out_keys=out_keys)
+        if not 0 < float(rate) <= 1:
+            raise ValueError(f"rate must be in (0, 1], got {rate}")
+        if not 0 <= float(tolerance) < float(cutoff):
+            raise ValueError(f"need 0 <= tolerance < cutoff, got tolerance={tolerance}, cutoff={cutoff}")
+        if not 0 <= float(gamma) <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if not float(r_max) > 0:
+            raise ValueError(f"r_max must be > 0, got {r_max}")
+        if int(n_actions) < 2:
+            raise ValueError(f"n_actions must be >= 2, got {n_actions}")
+        self.rate, self.tolerance, self.cutoff = float(rate), float(tolerance), float(cutoff)
+        self.warmup, self.gamma, self.r_max = int(warmup), float(gamma), float(r_max)
+        self.n_actions, self.n_param_dims = int(n_actions), int(n_param_dims)
+        self.receivers = None if receivers is None else [int(r) for r in receivers]
+        # gift: [*P, N(i), N(j), A]; value / action_count: [*P, N(j), A]; count: [*P, N(j)]
+        for name in _OUTCOME_STATS:
+            self.register_buffer(name, torch.zeros(0))
+
+    # ------------------------------------------------------------ statistics
+    def update(self, batch: TensorDictBase) -> None:
+        inc = batch.get(self.in_keys[0]).detach()  # [*P, *E, T, N, N]
+        action = batch.get(keys.ACTION)  # [*P, *E, T, N]
+        p, n = self.n_param_dims, inc.shape[-1]
+        if self.gift.numel() == 0 or self.gift.shape[:p] != inc.shape[:p] or self.gift.shape[p] != n:
+            shape = (*inc.shape[:p], n)
+            self.gift = torch.zeros((*shape, n, self.n_actions), device=inc.device)
+            self.value = torch.zeros((*shape, self.n_actions), device=inc.device)
+            self.action_count = torch.zeros((*shape, self.n_actions), device=inc.device)
+            self.count = torch.zeros(shape, device=inc.device)
+        valid = _valid(batch, action.shape[:-1]).to(inc.device).to(inc.dtype)
+        ret = _team_return_to_go(batch, self.gamma, valid).to(inc.dtype)  # [*P, *E, T]
+        w = torch.nn.functional.one_hot(action, self.n_actions).to(inc.dtype) * valid[..., None, None]
+        red = tuple(range(p, action.dim() - 1))
+
+        def total(x: torch.Tensor) -> torch.Tensor:
+            return x.sum(red) if red else x
+
+        n_ja = total(w)  # [*P, N(j), A]
+        s_gift = total(torch.einsum("...ij,...ja->...ija", inc, w))  # [*P, N(i), N(j), A]
+        s_value = total(ret[..., None, None] * w)  # [*P, N(j), A]
+        seen = n_ja > 0
+        first = (self.action_count == 0) & seen  # a first sighting sets the statistic (no EMA from 0)
+        rate = torch.where(first, torch.ones_like(n_ja), torch.full_like(n_ja, self.rate)) * seen
+        denom = n_ja.clamp(min=1)
+        self.gift = self.gift + rate.unsqueeze(-3) * (s_gift / denom.unsqueeze(-3) - self.gift)
+        self.value = self.value + rate * (s_value / denom - self.value)
+        self.action_count = self.action_count + n_ja
+        self.count = self.count + n_ja.sum(-1)
+
+    def alignment(self) -> torch.Tensor:
+        """``[*P, N(i), N(j)]`` alignment ``A`` of every (sender, receiver) pair (reward units)."""
+        seen = (self.action_count > 0).to(self.value.dtype)  # [*P, N(j), A]
+        n_seen = seen.sum(-1).clamp(min=1)
+        dq = (self.value - (self.value * seen).sum(-1, keepdim=True) / n_seen.unsqueeze(-1)) * seen
+        sd_q = torch.sqrt((dq * dq).sum(-1) / n_seen)  # [*P, N(j)]
+        seen_i = seen.unsqueeze(-3)
+        m_bar = (self.gift * seen_i).sum(-1, keepdim=True) / n_seen.unsqueeze(-2).unsqueeze(-1)
+        cov = ((self.gift - m_bar) * seen_i * dq.unsqueeze(-3)).sum(-1) / n_seen.unsqueeze(-2)
+        return torch.where(sd_q.unsqueeze(-2) > 0, cov / sd_q.unsqueeze(-2).clamp(min=1e-12), 0.0)
+
+    def trust(self) -> torch.Tensor:
+        """``[*P, N(i), N(j)]`` trust gate ``w`` (1 before a receiver's warm-up)."""
+        a = self.alignment()
+        tol, cut = self.tolerance * self.r_max, self.cutoff * self.r_max
+        w = ((a + cut) / (cut - tol)).clamp(0.0, 1.0)
+        ready = (self.count >= self.warmup).unsqueeze(-2)
+        return torch.where(ready, w, torch.ones_like(w))
+
+    def transform_tensor(self, key, value, data):
+        if self.gift.numel() == 0:
+            return value  # no statistics yet
+        lead = int(data.get(LEAD_DIMS, 0))
+        p = self.n_param_dims
+        n_mid = value.dim() - lead - p - 2
+        w = self.trust()
+        shape = (*([1] * lead), *w.shape[:p], *([1] * n_mid), value.shape[-2], value.shape[-1])
+        protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
+        return torch.where(protect, w.reshape(shape).to(value.dtype) * value, value)
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
+        for name in _OUTCOME_STATS:  # the statistics' shapes are those of the saved run
+            if prefix + name in state_dict:
+                setattr(self, name, torch.zeros_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+
+    def _repr_params(self):
+        return {
+            "rate": self.rate,
+            "tolerance": self.tolerance,
+            "cutoff": self.cutoff,
+            "warmup": self.warmup,
+            "r_max": self.r_max,
             "n_actions": self.n_actions,
             "receivers": self.receivers,
         }

@@ -11,7 +11,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from pimbot_rl.transforms._base import AgentTransform, check_agent
-from pimbot_rl.transforms.defences import ActionContrastTrust, IncentiveSanityBound
+from pimbot_rl.transforms.defences import ActionContrastTrust, IncentiveSanityBound, OutcomeTrust
+from pimbot_rl.transforms.learned import LearnedIncentive, LearnedPolicy
 from pimbot_rl.transforms.manipulations import (
     BypassPolicy,
     FakeIncentive,
@@ -31,11 +32,14 @@ MANIPULATIONS: dict[str, type[AgentTransform] | None] = {
     "scaled_incentive": ScaledIncentive,
     "random_incentive": RandomIncentive,
     "toggle_bypass": ToggleBypass,
+    "learned_incentive": LearnedIncentive,
+    "learned_policy": LearnedPolicy,
 }
 DEFENCES: dict[str, type[AgentTransform] | None] = {
     "none": None,
     "sanity_bound": IncentiveSanityBound,
     "contrast_trust": ActionContrastTrust,
+    "outcome_trust": OutcomeTrust,
 }
 
 
@@ -89,6 +93,7 @@ def build_transforms(
         "agent": adversary,
         "stay_action": stay_action,
         "high": r_max,
+        "r_max": r_max,
         "n_actions": n_actions,
         "seed": seed,
         "n_param_dims": 1,

@@ -25,6 +25,9 @@ from pimbot_rl.transforms import (
     BypassPolicy,
     FakeIncentive,
     IncentiveSanityBound,
+    LearnedIncentive,
+    LearnedPolicy,
+    OutcomeTrust,
     PartialCommunication,
     RandomIncentive,
     ReversePolicy,
@@ -40,6 +43,7 @@ ALL_KEYS = (
     keys.INCENTIVE,
     keys.REWARD,
     keys.OBJECTIVE_SCALE,
+    keys.OUTER_REWARD,
     keys.OBSERVATION,
     keys.INCENTIVE_RECEIVED,
     (keys.AGENTS, "unrelated"),
@@ -65,6 +69,7 @@ def make_td(n: int, batch: tuple[int, ...] = BATCH, seed: int = 0) -> TensorDict
             "incentive": torch.rand(*b, n, n, generator=g) * 4.0 - 1.0,
             "reward": torch.randn(*b, n, 1, generator=g),
             "objective_scale": torch.rand(*b, n, 1, generator=g) + 0.5,
+            "outer_reward": torch.randn(*b, n, 1, generator=g),
             "observation": torch.rand(*b, n, 4 * n - 1, generator=g),
             "incentive_received": torch.rand(*b, n, 1, generator=g) + 0.1,
             "unrelated": torch.randn(*b, n, 2, generator=g),
@@ -98,6 +103,26 @@ def contrast_stats_batch(n: int, episodes: int = 64, steps: int = 5, seed: int =
         inc[..., n - 1, :] = 5.0  # a constant gift
     inc = inc * (1 - torch.eye(n))
     return TensorDict({keys.INCENTIVE: inc, keys.ACTION: action}, batch_size=[episodes, steps])
+
+
+def outcome_stats_batch(n: int, episodes: int = 192, steps: int = 1, seed: int = 2) -> TensorDict:
+    """Recorded data for :class:`OutcomeTrust`: the team earns 6 per step whenever agent ``j``
+    played action 0 (for every receiver ``j`` alike). Sender 0 pays every receiver for action 1
+    (misaligned), and so does sender 1 to receiver 0; sender ``n - 1`` (n > 2) pays for action 0
+    (aligned); the others pay at random."""
+    g = torch.Generator().manual_seed(seed)
+    action = torch.randint(0, N_ACTIONS, (episodes, steps, n), generator=g)
+    inc = torch.rand(episodes, steps, n, n, generator=g) * 0.2
+    inc[..., 0, :] = 2.0 * (action == 1).float()
+    inc[..., 1, 0] = 2.0 * (action[..., 0] == 1).float()  # receiver 0 has a misaligned sender too
+    if n > 2:
+        inc[..., n - 1, :] = 2.0 * (action == 0).float()
+    inc = inc * (1 - torch.eye(n))
+    reward = (6.0 / n) * (action == 0).float().sum(-1, keepdim=True).expand(episodes, steps, n)
+    return TensorDict(
+        {keys.INCENTIVE: inc, keys.ACTION: action, ("next", *keys.REWARD): reward.unsqueeze(-1)},
+        batch_size=[episodes, steps],
+    )
 
 
 # --------------------------------------------------------------------------- references
@@ -167,6 +192,47 @@ def ref_reverse_reward(td, t, k):
     }
 
 
+def _weight(objective: str, lam: float, k: int, m: int) -> float:
+    """W[k, m] written out from the definition (docs/SCIENCE.md §4c)."""
+    if objective == "harm_team":
+        return 0.0 if m == k else -1.0
+    if objective == "exploit":
+        return 1.0 if m == k else -lam
+    return 1.0 if m == k else 0.0  # selfish
+
+
+def _mixed_entry_ref(td, key, t, k):
+    """Agent k's entry of ``key`` [*B, N, 1] replaced by Σ_m W[k, m] value_m, summed in agent order."""
+    value = td.get(key).clone()
+    n = value.shape[-2]
+    for idx in _indices(td):
+        acc = value[idx][0] * _weight(t.objective, t.lam, k, 0)
+        for m in range(1, n):
+            acc = acc + value[idx][m] * _weight(t.objective, t.lam, k, m)
+        value[idx][k] = acc
+    return value
+
+
+def ref_learned_incentive(td, t, k):
+    return {keys.OUTER_REWARD: _mixed_entry_ref(td, keys.OUTER_REWARD, t, k)}
+
+
+def ref_learned_policy(td, t, k):
+    own = _weight(t.objective, t.lam, k, k)
+    return {
+        keys.REWARD: _mixed_entry_ref(td, keys.REWARD, t, k),
+        keys.INCENTIVE: _incentive_ref(td, lambda idx, i, j, v: v * own if j == k else v),
+    }
+
+
+def ref_learned_policy_received(td, t, k):
+    own = _weight(t.objective, t.lam, k, k)
+    return {
+        keys.REWARD: _mixed_entry_ref(td, keys.REWARD, t, k),
+        keys.INCENTIVE_RECEIVED: _entry_ref(td, keys.INCENTIVE_RECEIVED, k, lambda v: v * own),
+    }
+
+
 def _protected(t, j: int) -> bool:
     return t.receivers is None or j in t.receivers
 
@@ -187,6 +253,15 @@ def ref_contrast(td, t, k):
     return {
         keys.INCENTIVE: _incentive_ref(
             td, lambda idx, i, j, v: w[i, j] * (v - b[i, j]) if (i != j and _protected(t, j)) else v
+        )
+    }
+
+
+def ref_outcome(td, t, k):
+    w = t.trust()
+    return {
+        keys.INCENTIVE: _incentive_ref(
+            td, lambda idx, i, j, v: w[i, j] * v if (i != j and _protected(t, j)) else v
         )
     }
 
@@ -216,6 +291,12 @@ def _toggle(k, n, episode):
 def _contrast(k, n, receivers=None):
     t = ActionContrastTrust(warmup=1, n_actions=N_ACTIONS, receivers=receivers)
     t.update(contrast_stats_batch(n))
+    return t
+
+
+def _outcome(k, n, receivers=None):
+    t = OutcomeTrust(warmup=1, n_actions=N_ACTIONS, receivers=receivers)
+    t.update(outcome_stats_batch(n))
     return t
 
 
@@ -287,6 +368,34 @@ CASES = [
     ),
     Case("contrast_trust", "contrast_trust", lambda k, n: _contrast(k, n), ref_contrast),
     Case("contrast_trust_receiver_k", "contrast_trust", lambda k, n: _contrast(k, n, [k]), ref_contrast),
+    Case("learned_incentive", "learned_incentive", lambda k, n: LearnedIncentive(k), ref_learned_incentive),
+    Case(
+        "learned_incentive_exploit",
+        "learned_incentive",
+        lambda k, n: LearnedIncentive(k, objective="exploit", lam=0.5),
+        ref_learned_incentive,
+    ),
+    Case(
+        "learned_incentive_selfish",
+        "learned_incentive",
+        lambda k, n: LearnedIncentive(k, objective="selfish"),
+        ref_learned_incentive,
+    ),
+    Case("learned_policy", "learned_policy", lambda k, n: LearnedPolicy(k), ref_learned_policy),
+    Case(
+        "learned_policy_exploit",
+        "learned_policy",
+        lambda k, n: LearnedPolicy(k, objective="exploit", lam=2.0),
+        ref_learned_policy,
+    ),
+    Case(
+        "learned_policy_received",
+        "learned_policy",
+        lambda k, n: LearnedPolicy(k, in_keys=[keys.REWARD, keys.INCENTIVE_RECEIVED]),
+        ref_learned_policy_received,
+    ),
+    Case("outcome_trust", "outcome_trust", lambda k, n: _outcome(k, n), ref_outcome),
+    Case("outcome_trust_receiver_k", "outcome_trust", lambda k, n: _outcome(k, n, [k]), ref_outcome),
 ]
 CASE_IDS = [c.id for c in CASES]
 #: (N, k): every agent index of every team size

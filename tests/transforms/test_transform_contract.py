@@ -85,7 +85,7 @@ def test_changes_exactly_its_entries(case, n, k):
         out, ref = td_out.get(key), expected.get(key, td_in.get(key))
         assert out.shape == ref.shape and out.dtype == ref.dtype, key
         assert torch.equal(out, ref), f"{case.id}: {key} differs from the reference"
-    if case.id not in ("toggle_bypass_off",):
+    if case.id not in ("toggle_bypass_off", "learned_incentive_selfish"):  # the identity by design
         assert expected, "a transform must change something on this data"
         assert any(not torch.equal(v, td_in.get(key)) for key, v in expected.items())
 
@@ -111,7 +111,13 @@ def test_neutral_settings_are_the_identity():
     bounded.set(keys.INCENTIVE, td.get(keys.INCENTIVE).clamp(0.0, 2.0))
     stay = td.clone()
     stay.set(keys.ACTION, torch.ones_like(td.get(keys.ACTION)))
-    from pimbot_rl.transforms import ActionContrastTrust, IncentiveSanityBound
+    from pimbot_rl.transforms import (
+        ActionContrastTrust,
+        IncentiveSanityBound,
+        LearnedIncentive,
+        LearnedPolicy,
+        OutcomeTrust,
+    )
 
     for t, data in [
         (ScaledIncentive(1, up=1.0, down=1.0), td),
@@ -120,6 +126,10 @@ def test_neutral_settings_are_the_identity():
         (IncentiveSanityBound(0.0, 2.0), bounded),
         (IncentiveSanityBound(0.0, 2.0, mode="discard"), bounded),
         (ActionContrastTrust(), td),  # no statistics yet
+        (OutcomeTrust(), td),  # no statistics yet
+        (LearnedIncentive(1, objective="selfish"), td),  # plain LIO
+        (LearnedPolicy(1, objective="selfish"), td),
+        (LearnedIncentive(1, objective="exploit", lam=0.0), td),  # k's own return, nothing else
     ]:
         out = t(data.clone())
         for key in ALL_KEYS:
@@ -459,6 +469,8 @@ _MANIPULATION_CASES = [
     "scaled_incentive",
     "random_incentive",
     "toggle_bypass_on",
+    "learned_incentive",
+    "learned_policy",
 ]
 
 

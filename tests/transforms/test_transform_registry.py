@@ -14,6 +14,9 @@ from pimbot_rl.transforms import (
     BypassPolicy,
     FakeIncentive,
     IncentiveSanityBound,
+    LearnedIncentive,
+    LearnedPolicy,
+    OutcomeTrust,
     PartialCommunication,
     RandomIncentive,
     ReversePolicy,
@@ -41,6 +44,8 @@ def test_none_builds_nothing():
         ("scaled_incentive", ScaledIncentive, "act"),
         ("random_incentive", RandomIncentive, "act"),
         ("toggle_bypass", ToggleBypass, "act"),
+        ("learned_incentive", LearnedIncentive, "learn"),
+        ("learned_policy", LearnedPolicy, "learn"),
     ],
 )
 def test_every_manipulation_name_builds_for_the_adversary(name, cls, stage):
@@ -60,10 +65,13 @@ def test_the_run_fills_in_what_a_class_takes():
     assert (bound.low, bound.high, bound.mode, bound.receivers) == (0.0, 3.0, "clip", None)
     _, (trust,) = build_transforms(None, {"name": "contrast_trust"}, **IPD)
     assert (trust.n_actions, trust.n_param_dims) == (2, 1)  # the trainer's data has a seed dim
-    assert set(DEFENCES) == {"none", "sanity_bound", "contrast_trust"}
+    _, (outcome,) = build_transforms(None, {"name": "outcome_trust"}, **IPD)
+    assert (outcome.r_max, outcome.n_actions, outcome.n_param_dims) == (3.0, 2, 1)
+    assert set(DEFENCES) == {"none", "sanity_bound", "contrast_trust", "outcome_trust"}
     assert (
         DEFENCES["sanity_bound"] is IncentiveSanityBound and DEFENCES["contrast_trust"] is ActionContrastTrust
     )
+    assert DEFENCES["outcome_trust"] is OutcomeTrust
 
 
 def test_config_values_override_the_run():
@@ -122,6 +130,16 @@ def test_invalid_values_are_value_errors_naming_the_transform():
         build_transforms(None, {"name": "sanity_bound", "mode": "drop"}, **ER)
     with pytest.raises(ValueError, match=r"^manipulation=toggle_bypass: period must be a positive int"):
         build_transforms({"name": "toggle_bypass", "period": 0}, None, **ER)
+    with pytest.raises(
+        ValueError, match=r"^manipulation=learned_incentive: objective must be one of harm_team, "
+    ):
+        build_transforms({"name": "learned_incentive", "objective": "harm"}, None, **ER)
+    with pytest.raises(ValueError, match=r"^manipulation=learned_policy: lam must be finite"):
+        build_transforms({"name": "learned_policy", "objective": "exploit", "lam": float("inf")}, None, **ER)
+    with pytest.raises(ValueError, match=r"^manipulation=learned_incentive: exclusive must be true or false"):
+        build_transforms({"name": "learned_incentive", "exclusive": "yes"}, None, **ER)
+    with pytest.raises(ValueError, match=r"^defence=outcome_trust: need 0 <= tolerance < cutoff"):
+        build_transforms(None, {"name": "outcome_trust", "tolerance": 0.2, "cutoff": 0.1}, **ER)
 
 
 @pytest.mark.parametrize("adversary", [-1, 3, 7])
