@@ -56,6 +56,10 @@ INCENTIVE_UPDATES = ("own", "coupled")
 COST_UNITS = ("incentive", "sigmoid")
 
 
+def _in_keys(t) -> tuple:
+    return tuple(getattr(t, "in_keys", ()) or ())
+
+
 def _expand_front(t: torch.Tensor, n: int) -> torch.Tensor:
     return t.unsqueeze(0).expand(n, *t.shape)
 
@@ -79,7 +83,8 @@ class LIOLoss(PGLoss):
         act_transforms: act-time manipulations; their effect on the incentive is replayed on
             the recomputed incentives, so the constants they write carry no gradient.
         learn_transforms: learn-time manipulations and defences applied to what the agents
-            learn from (incentive matrix, extrinsic reward, objective scale).
+            learn from (incentive matrix, extrinsic reward, objective scale, and the givers'
+            outer credit ``("agents", "outer_reward")``, see :meth:`outer_reward`).
         lookahead_models_adversary: if ``False`` (default, as the PIMbot code), the givers'
             model of every recipient's update ignores *adversarial* learn-time transforms
             (§3.7); the update each agent actually performs always applies all of them.
@@ -225,6 +230,12 @@ class LIOLoss(PGLoss):
         self.act_transforms = list(act_transforms)
         self.lookahead_models_adversary = bool(lookahead_models_adversary)
         self.separate_givers = (n_agents > 2) if separate_givers is None else bool(separate_givers)
+        #: learn-time transforms that rewrite a giver's outer objective (a learned incentive attack)
+        self.outer_transforms = [t for t in self.learn_transforms if keys.OUTER_REWARD in _in_keys(t)]
+        #: givers whose η only their own optimiser moves (the coupled rule, :meth:`giver_losses`)
+        self.exclusive_givers = sorted(
+            {g for t in self.learn_transforms if (g := getattr(t, "exclusive_giver", None)) is not None}
+        )
         #: compute the diagnostics (incentive given, lookahead step norm) in ``forward``;
         #: trainers that do not log them every iteration switch this off to save time
         self.diagnostics = True
@@ -263,8 +274,10 @@ class LIOLoss(PGLoss):
         return reward + received, scale
 
     def _has_hidden_transforms(self) -> bool:
+        # (a transform of the outer credit alone changes no recipient's step)
         return (not self.lookahead_models_adversary) and any(
-            getattr(t, "adversarial", False) for t in self.learn_transforms
+            getattr(t, "adversarial", False) and set(_in_keys(t)) - {keys.OUTER_REWARD}
+            for t in self.learn_transforms
         )
 
     # ------------------------------------------------------------ inner step
@@ -357,6 +370,17 @@ class LIOLoss(PGLoss):
                 p.copy_(new)
 
     # ------------------------------------------------------------ outer step
+    def outer_reward(self, reward: torch.Tensor) -> torch.Tensor:
+        """``[*B, T, N]`` what each giver's outer loss credits on τ̂: its extrinsic reward, as
+        rewritten by the learn-time transforms of ``("agents", "outer_reward")`` (a learned
+        incentive attack: ``Σ_m W[k, m] r_m`` for the adversary k)."""
+        if not self.outer_transforms:
+            return reward
+        data = {keys.OUTER_REWARD: reward.unsqueeze(-1), keys.LEAD_DIMS: 0}
+        for t in self.outer_transforms:
+            data = t.apply_to(data)
+        return data[keys.OUTER_REWARD].squeeze(-1)
+
     def _outer_value(
         self, theta_hat, obs, action, reward, valid, g, giver: int | None = None
     ) -> torch.Tensor:
@@ -368,7 +392,7 @@ class LIOLoss(PGLoss):
         index = action.unsqueeze(0).expand(g, *action.shape).unsqueeze(-1)
         logp = torch.gather(logp_all, -1, index.expand(*logp_all.shape[:-1], 1)).squeeze(-1)
         logp = logp * valid.unsqueeze(-1)
-        returns = F.discounted_returns(reward, self.gamma, valid)  # giver's extrinsic return
+        returns = F.discounted_returns(self.outer_reward(reward), self.gamma, valid)  # giver's credit
         if g == 1:
             lp = logp[0]
             others = lp.sum(-1, keepdim=True) - lp  # Σ_{j≠i} log π_j, for every giver i
@@ -393,7 +417,8 @@ class LIOLoss(PGLoss):
                     la.model_params, obs_h, action_h, epsilon=self.outer_epsilon
                 ),
             )  # [P·N(j), R, R̂]: per agent, between the gradients at θ on τ and at θ̂ on τ̂
-            outer_returns = F.discounted_returns(reward_h, self.gamma, valid_h) * valid_h.unsqueeze(-1)
+            outer_returns = F.discounted_returns(self.outer_reward(reward_h), self.gamma, valid_h)
+            outer_returns = outer_returns * valid_h.unsqueeze(-1)
         learning_returns = F.discounted_returns(learning_reward, self.gamma, valid.unsqueeze(0))  # graph to η
         return first_order_incentive_loss(
             value, kernel, outer_returns, learning_returns, valid, scale, self.lookahead_lr, self.n_param_dims
@@ -435,6 +460,10 @@ class LIOLoss(PGLoss):
         ``policy_params``: differentiating loss_giver with respect to every η and θ is one step
         of the reference's ``Adam.minimize(loss_i)`` (docs/SCIENCE.md §3). Summed over seeds.
 
+        An exclusive giver k (:attr:`exclusive_givers`, a learned incentive attack) owns η_k:
+        the other givers' losses carry no gradient to η_k, and k's loss carries gradient to η_k
+        only (exact zeros elsewhere, so the other Adam slots never move).
+
         Args:
             tensordict: τ and τ̂ under the ``pre`` / ``post`` keys.
             giver: the agent whose losses are returned.
@@ -447,8 +476,10 @@ class LIOLoss(PGLoss):
         post = tensordict.get(self.tensor_keys.post)
         obs, action, reward, valid = self._read(pre)
         inc = self._incentives(pre, obs, action)
-        learning_reward, scale = self._learn_view(inc.unsqueeze(0), reward.unsqueeze(0), model=True)
         theta = self.policy_net.parameter_list() if policy_params is None else list(policy_params)
+        if self.exclusive_givers:
+            inc, theta = self._owned_graph(inc, theta, giver)
+        learning_reward, scale = self._learn_view(inc.unsqueeze(0), reward.unsqueeze(0), model=True)
         theta_in = [t.unsqueeze(0) for t in theta]
         j_model = self._inner_objective(
             theta_in,
@@ -467,6 +498,18 @@ class LIOLoss(PGLoss):
         else:
             cost = self._cost(inc, valid)[..., giver].sum()
         return loss, cost
+
+    def _owned_graph(self, inc: torch.Tensor, theta: list[torch.Tensor], giver: int):
+        """Keep the graph of only what ``giver``'s coupled step may move (see :meth:`giver_losses`)."""
+        n = self.n_agents
+        owned = torch.zeros(n, dtype=torch.bool, device=inc.device)
+        owned[self.exclusive_givers] = True
+        if giver in self.exclusive_givers:
+            rows = torch.arange(n, device=inc.device) == giver
+            theta = [t.detach() + 0.0 * t for t in theta]  # a zero gradient, not a missing one
+        else:
+            rows = ~owned
+        return torch.where(rows.view(n, 1), inc, inc.detach()), theta
 
     def forward(self, tensordict: TensorDictBase, lookahead: Lookahead | None = None) -> TensorDictBase:
         """Compute the LIO losses from ``tensordict[pre]`` (τ) and ``tensordict[post]`` (τ̂).
