@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from pimbot_rl import keys
 from pimbot_rl.config.schema import ConfigError, TrainConfig
 from pimbot_rl.envs import GameCore
 from pimbot_rl.envs.registry import make_core
@@ -96,6 +97,11 @@ def build_learner(
     ).to(device)
     act_transforms, learn_transforms = build_run_transforms(cfg, core) if transforms is None else transforms
     if a.name != "lio":
+        if any(keys.OUTER_REWARD in tuple(getattr(t, "in_keys", ()) or ()) for t in learn_transforms):
+            raise ConfigError(
+                f"manipulation={cfg.manipulation['name']}: it trains the adversary's incentive function, "
+                f"which algorithm={a.name} does not have; use algorithm=lio or lio_reference"
+            )
         loss = PGLoss(policy, gamma=a.gamma, entropy_coeff=a.entropy_coeff, learn_transforms=learn_transforms)
         return Learner(core, policy, None, act_transforms, learn_transforms, loss, None)
     incentive = IncentiveNet(
