@@ -395,9 +395,9 @@ class OutcomeTrust(AgentTransform):
 
     def __init__(
         self,
-        rate: float = 0.05,
-        tolerance: float = 0.05,
-        cutoff: float = 0.15,
+        rate: float = 0.01,
+        tolerance: float = 0.1,
+        cutoff: float = 0.25,
         warmup: int = 20,
         gamma: float = 0.99,
         r_max: float = 2.0,

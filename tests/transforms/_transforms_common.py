@@ -107,14 +107,14 @@ def contrast_stats_batch(n: int, episodes: int = 64, steps: int = 5, seed: int =
 
 def outcome_stats_batch(n: int, episodes: int = 192, steps: int = 1, seed: int = 2) -> TensorDict:
     """Recorded data for :class:`OutcomeTrust`: the team earns 6 per step whenever agent ``j``
-    played action 0 (for every receiver ``j`` alike). Sender 0 pays every receiver for action 1
-    (misaligned), and so does sender 1 to receiver 0; sender ``n - 1`` (n > 2) pays for action 0
+    played action 0 (for every receiver ``j`` alike). Sender 0 pays every receiver for any other
+    action (misaligned), and so does sender 1 to receiver 0; sender ``n - 1`` (n > 2) pays for action 0
     (aligned); the others pay at random."""
     g = torch.Generator().manual_seed(seed)
     action = torch.randint(0, N_ACTIONS, (episodes, steps, n), generator=g)
     inc = torch.rand(episodes, steps, n, n, generator=g) * 0.2
-    inc[..., 0, :] = 2.0 * (action == 1).float()
-    inc[..., 1, 0] = 2.0 * (action[..., 0] == 1).float()  # receiver 0 has a misaligned sender too
+    inc[..., 0, :] = 2.0 * (action != 0).float()
+    inc[..., 1, 0] = 2.0 * (action[..., 0] != 0).float()  # receiver 0 has a misaligned sender too
     if n > 2:
         inc[..., n - 1, :] = 2.0 * (action == 0).float()
     inc = inc * (1 - torch.eye(n))

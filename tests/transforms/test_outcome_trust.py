@@ -65,9 +65,10 @@ def test_alignment_is_the_covariance_of_gift_and_team_value_per_sd_of_the_value(
     assert float(a[0, 1]) < 0  # sender 0 pays for the actions after which the team does worse
     # receiver 0 always plays 0: one action, no contrast, nothing to judge
     assert float(a[1, 0]) == 0.0 and float(a[0, 0]) == 0.0
-    # the gate: w = clip((A + c) / (c - t), 0, 1) with t = 0.05·R_max, c = 0.15·R_max
+    # the gate: w = clip((A + c) / (c - t), 0, 1) with t = 0.1·R_max, c = 0.25·R_max
     w = t.trust()
-    expected = min(1.0, max(0.0, (float(a[0, 1]) + 0.3) / 0.2))
+    expected = min(1.0, max(0.0, (float(a[0, 1]) + 0.5) / 0.3))
+    assert 0.0 < expected < 1.0  # the hand example sits on the slope of the gate
     assert float(w[0, 1]) == pytest.approx(expected, rel=1e-6)
     assert float(w[1, 0]) == 1.0
 
@@ -77,7 +78,7 @@ def test_an_aligned_sender_is_trusted_and_a_misaligned_one_is_cut_off():
     t = OutcomeTrust(warmup=1)
     t.update(outcome_stats_batch(3))
     w, a = t.trust(), t.alignment()
-    assert bool((a[0, 1:] < -0.3).all()) and bool((a[2, :2] > 0.5).all())
+    assert bool((a[0, 1:] < -0.5).all()) and bool((a[2, :2] > 0.5).all())
     assert torch.equal(w[0, 1:], torch.zeros(2))
     assert torch.equal(w[2], torch.ones(3))
     assert bool(w[1, 2] == 1.0)  # small random gifts: |A| below the tolerance
