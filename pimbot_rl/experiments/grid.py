@@ -198,6 +198,75 @@ def paper_grid(
     return jobs
 
 
+#: the learned (adaptive) attacks of ``reproduce --adaptive`` (docs/SCIENCE.md §4c), with their
+#: preset objective (harm_team)
+ADAPTIVE_ATTACKS = ("learned_incentive", "learned_policy")
+#: the fixed attack inside [0, R_max] every room's learned attacks are compared with (partial
+#: communication, also in range, is a cell of the main grid)
+IN_RANGE_BASELINES = ("random_incentive",)
+#: the defences the learned attacks face on the defence room (``none`` included)
+ADAPTIVE_DEFENCES = ("none", "sanity_bound", "contrast_trust", "outcome_trust")
+
+
+def adaptive_grid(
+    rooms: Sequence[str] = ROOMS,
+    *,
+    episodes: int = 25000,
+    n_seeds: int = 10,
+    defence_room: str | None = "er_2_1",
+    extra: Sequence[str] = (),
+    algorithm: str = DEFAULT_ALGORITHM,
+) -> list[Job]:
+    """The optional adaptive block (``reproduce --adaptive``): the learned attacks in every room.
+
+    Per room: :data:`ADAPTIVE_ATTACKS` and the in-range baseline :data:`IN_RANGE_BASELINES`,
+    undefended. On ``defence_room``: each learned attack under each of :data:`ADAPTIVE_DEFENCES`,
+    and clean LIO under each defence (the defences' cost). A job that is also a job of
+    :func:`paper_grid` (clean LIO with sanity_bound, random incentives on the defence room) has
+    the same name and overrides there, so the two grids share its run.
+
+    Examples:
+        >>> [j.name for j in adaptive_grid(["ipd"], defence_room=None, algorithm="lio")]
+        ['ipd__learned_incentive', 'ipd__learned_policy', 'ipd__random_incentive']
+    """
+    suffix = job_suffix(algorithm)
+    common = [f"episodes={episodes}", f"n_seeds={n_seeds}", "progress=false", *extra]
+    jobs = []
+    for room in rooms:
+        for attack in (*ADAPTIVE_ATTACKS, *IN_RANGE_BASELINES):
+            in_defence_grid = room == defence_room and attack in IN_RANGE_BASELINES
+            name = f"{room}__{attack}__none{suffix}" if in_defence_grid else f"{room}__{attack}{suffix}"
+            ov = [f"env={room}", f"algorithm={algorithm}", "adversary=0", f"manipulation={attack}"]
+            if in_defence_grid:
+                ov.append("defence=none")
+            tags = {"room": room, "condition": attack, "defence": "none", "algorithm": algorithm}
+            jobs.append(Job(name, [*ov, *common], "adaptive", tags))
+    if defence_room is not None:
+        for attack in (*ADAPTIVE_ATTACKS, "none"):
+            for defence in ADAPTIVE_DEFENCES[1:]:
+                ov = [
+                    f"env={defence_room}",
+                    f"algorithm={algorithm}",
+                    "adversary=0",
+                    f"manipulation={attack}",
+                    f"defence={defence}",
+                ]
+                tags = {"room": defence_room, "condition": attack, "defence": defence, "algorithm": algorithm}
+                jobs.append(
+                    Job(f"{defence_room}__{attack}__{defence}{suffix}", [*ov, *common], "defence", tags)
+                )
+    return jobs
+
+
+def merge_jobs(*grids: Sequence[Job]) -> list[Job]:
+    """The jobs of several grids, each name once (the first grid's job wins)."""
+    seen: dict[str, Job] = {}
+    for grid in grids:
+        for job in grid:
+            seen.setdefault(job.name, job)
+    return list(seen.values())
+
+
 def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
     """True if ``run_dir`` holds this job's complete run.
 
