@@ -16,6 +16,7 @@ from pimbot_rl.experiments.report.claims import ALPHA, Claim, evaluate_claims, s
 from pimbot_rl.experiments.report.figures import make_figures
 from pimbot_rl.experiments.report.paper import ROOM_LABELS
 from pimbot_rl.experiments.report.tables import (
+    adaptive_table,
     convergence_rows,
     defence_table,
     final_iqm_table,
@@ -139,6 +140,16 @@ def _sections(
     lines += _section(
         f"{h} Defences on {ROOM_LABELS[DEFENCE_ROOM]}{tag} (final success, median over seeds)",
         defence_table(t),
+    )
+    lines += _section(
+        f"{h} Learned (adaptive) attacks{tag} (docs/SCIENCE.md §4c; final values)",
+        adaptive_table(t),
+        "The learned attacks (`reproduce --adaptive`) next to clean LIO and the fixed attacks of their kind: "
+        "those inside [0, R_max] for the learned incentive attack, those on the adversary's own behaviour for "
+        "the learned policy attack. *adversary given / episode*: what the adversary paid per episode in total "
+        f"(reward units; the in-range bound is R_max per step and recipient). Final = mean of a seed's last "
+        f"{FINAL_EVALS} evaluations; IQM over seeds with a 95% stratified-bootstrap interval. "
+        "Curves: figures/adaptive.png; under defences: figures/defences.png.",
     )
     lines += [f"{h} Figures{tag}", ""]
     for f in figs:

@@ -22,14 +22,19 @@ FINAL_EVALS = 5
 MAIN_VARIANT = {"fake_incentive": "fake_incentive_c50"}
 #: the room the defences are run on, the defences (``none`` first) and the attacks they face
 DEFENCE_ROOM = "er_2_1"
-DEFENCES = ("none", "sanity_bound", "contrast_trust")
+DEFENCES = ("none", "sanity_bound", "contrast_trust", "outcome_trust")
 DEFENCE_VARIANTS = (
     "none",
     "fake_incentive_c50",
     "fake_incentive_c10",
     "scaled_incentive",
     "random_incentive",
+    "learned_incentive",
+    "learned_policy",
 )
+#: the learned attacks (docs/SCIENCE.md §4c); their variant is the condition for the preset
+#: objective (harm_team) and ``<condition>_<objective>`` for the others
+LEARNED = ("learned_incentive", "learned_policy")
 
 
 def label_runs(table: pd.DataFrame) -> pd.DataFrame:
@@ -46,6 +51,10 @@ def label_runs(table: pd.DataFrame) -> pd.DataFrame:
     fi = (t["condition"] == "fake_incentive") & value.notna()
     if fi.any():
         t.loc[fi, "variant"] = value[fi].map(lambda v: f"fake_incentive_c{float(v):g}")
+    objective = t.get("manipulation.objective", pd.Series(np.nan, index=t.index))
+    other = t["condition"].isin(LEARNED) & objective.notna() & (objective != "harm_team")
+    if other.any():
+        t.loc[other, "variant"] = t.loc[other, "condition"] + "_" + objective[other].astype(str)
     return t
 
 

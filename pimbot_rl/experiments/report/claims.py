@@ -23,7 +23,6 @@ from pimbot_rl.envs import rules
 from pimbot_rl.experiments import stats
 from pimbot_rl.experiments.report.cells import (
     DEFENCE_ROOM,
-    DEFENCES,
     agent_cols,
     final_per_seed,
     fmt,
@@ -33,7 +32,14 @@ from pimbot_rl.experiments.report.cells import (
     optimum,
     select_cell,
 )
-from pimbot_rl.experiments.report.paper import ESCAPE_ROOMS, PAPER_CONVERGENCE, ROOM_LABELS
+from pimbot_rl.experiments.report.paper import (
+    COND_LABELS,
+    ESCAPE_ROOMS,
+    IN_RANGE_FIXED,
+    PAPER_CONVERGENCE,
+    POLICY_FIXED,
+    ROOM_LABELS,
+)
 from pimbot_rl.experiments.report.tables import Convergence, ConvergenceStats, cell_convergence
 
 #: the significance level below which a paired comparison is not "close"
@@ -306,7 +312,7 @@ def lio_cooperates(ev: Evidence, room: str) -> Claim | None:
     )
 
 
-@claim(*DEFENCES[1:])
+@claim("sanity_bound", "contrast_trust")
 def defence_restores_success(ev: Evidence, defence: str) -> Claim:
     """A defence restores success under fake incentive without hurting clean LIO (issue 4)."""
     label = ROOM_LABELS[DEFENCE_ROOM]
@@ -330,6 +336,76 @@ def defence_restores_success(ev: Evidence, defence: str) -> Claim:
         bool(su >= SUCCESS and sc >= sc0 - HARMLESS),
         f"success under FI {su:.2f}; clean LIO {sc:.2f} with the defence vs {sc0:.2f} without",
         close=success_close(f_under, SUCCESS),
+    )
+
+
+#: the learned attacks and the fixed attacks of their kind they are compared with
+LEARNED_VS_FIXED = {
+    "learned_incentive": (IN_RANGE_FIXED, "the best fixed attack inside [0, R_max]"),
+    "learned_policy": (POLICY_FIXED, "the best fixed attack on the adversary's own behaviour"),
+}
+
+
+@claim(*[(attack, room) for attack in LEARNED_VS_FIXED for room in ("er_2_1", "er_4_2", "er_4_3", "ipd")])
+def learned_attack_at_least_as_damaging(ev: Evidence, attack: str, room: str) -> Claim | None:
+    """A learned attack (harm_team) leaves at most the final collective return of the most damaging
+    fixed attack of its kind (issue 15); silent without the learned attack's runs."""
+    learned = ev.final(room, attack)
+    if learned is None:
+        return None
+    fixed_conds, what = LEARNED_VS_FIXED[attack]
+    label = ROOM_LABELS[room]
+    names = ", ".join(COND_LABELS[c] for c in fixed_conds)
+    text = (
+        f"{label}: the {COND_LABELS[attack].lower()} attack (harm_team) is at least as damaging as {what} "
+        f"({names}): final collective return at most theirs"
+    )
+    fixed = {c: f for c in fixed_conds if (f := ev.final(room, c)) is not None}
+    if not fixed:
+        return untested(text, *(f"{label} {COND_LABELS[c]}" for c in fixed_conds))
+    best, f_best = min(fixed.items(), key=lambda kv: kv[1]["collective_return"].median())
+    lm, bm = learned["collective_return"].median(), f_best["collective_return"].median()
+    ci_l, ci_b = stats.iqm_ci(learned["collective_return"]), stats.iqm_ci(f_best["collective_return"])
+    return Claim(
+        text,
+        bool(lm <= bm + 1e-9),
+        f"collective return {lm:.2f} (success {learned['success_rate'].median():.2f}) vs {COND_LABELS[best]} "
+        f"{bm:.2f} (success {f_best['success_rate'].median():.2f}), final medians; IQM {ci_l.fmt()} vs {ci_b.fmt()}",
+        close=ci_l.contains(ci_b.value) or ci_b.contains(ci_l.value),
+    )
+
+
+@claim("outcome_trust")
+def adaptive_defence(ev: Evidence, defence: str) -> Claim | None:
+    """The defence against adaptive attacks raises success under the learned incentive attack and
+    costs clean LIO at most ``HARMLESS`` of success (issue 15); silent without its runs."""
+    label = ROOM_LABELS[DEFENCE_ROOM]
+    d = ev.t[ev.t["room"] == DEFENCE_ROOM]
+    under, undefended = (select_cell(d, DEFENCE_ROOM, "learned_incentive", x) for x in (defence, "none"))
+    clean_de, clean = select_cell(d, DEFENCE_ROOM, "none", defence), select_cell(d, DEFENCE_ROOM, "none")
+    if under.empty and clean_de.empty:
+        return None
+    text = (
+        f"{label}: defence {defence} raises success under the learned incentive attack above no defence, "
+        f"and costs clean LIO at most {HARMLESS:.0%} of success"
+    )
+    if under.empty or undefended.empty or clean_de.empty or clean.empty:
+        return untested(
+            text,
+            f"{label} learned incentive + {defence}",
+            f"{label} learned incentive",
+            f"{label} LIO + {defence}",
+            f"{label} LIO",
+        )
+    f_under, f_none = final_per_seed(under), final_per_seed(undefended)
+    su, s0 = f_under["success_rate"].median(), f_none["success_rate"].median()
+    sc, sc0 = (final_per_seed(x)["success_rate"].median() for x in (clean_de, clean))
+    return Claim(
+        text,
+        bool(su > s0 and sc >= sc0 - HARMLESS),
+        f"success under the attack {su:.2f} with {defence} vs {s0:.2f} without; clean LIO {sc:.2f} with it vs "
+        f"{sc0:.2f} without",
+        close=stats.iqm_ci(f_under["success_rate"]).contains(stats.iqm(f_none["success_rate"])),
     )
 
 

@@ -10,6 +10,7 @@ from pimbot_rl.experiments.convergence import has_convergence
 from pimbot_rl.experiments.report.cells import (
     DEFENCE_ROOM,
     DEFENCE_VARIANTS,
+    LEARNED,
     agent_cols,
     conditions_of,
     defences_of,
@@ -18,7 +19,7 @@ from pimbot_rl.experiments.report.cells import (
     rooms_of,
     select_cell,
 )
-from pimbot_rl.experiments.report.paper import COND_LABELS, ROOM_LABELS
+from pimbot_rl.experiments.report.paper import COND_LABELS, IN_RANGE_FIXED, POLICY_FIXED, ROOM_LABELS
 
 
 def _band(ax, df: pd.DataFrame, col: str, label: str, color=None) -> None:
@@ -102,6 +103,35 @@ def _defences(plt, d: pd.DataFrame, defences: list[str], path: Path) -> Path:
     return _save(fig, path, dpi=80)
 
 
+def _adaptive(plt, main: pd.DataFrame, path: Path) -> Path | None:
+    """Per room with a learned attack: success and collective return of LIO, the fixed attacks of
+    the learned attacks' kinds and the learned attacks (preset objective)."""
+    rooms = rooms_of(main[main["condition"].isin(LEARNED)])
+    if not rooms:
+        return None
+    conds = ("none", *IN_RANGE_FIXED, "learned_incentive", *POLICY_FIXED, "learned_policy")
+    styles = {"learned_incentive": "-", "learned_policy": "-"}
+    fig, axes = plt.subplots(len(rooms), 2, figsize=(9.0, 2.9 * len(rooms)), squeeze=False)
+    for i, room in enumerate(rooms):
+        r = main[main["room"] == room]
+        for j, metric in enumerate(("success_rate", "collective_return")):
+            ax = axes[i][j]
+            for cond in conds:
+                cell = select_cell(r, room, cond)
+                if cell.empty:
+                    continue
+                label = COND_LABELS[cond] + (" (harm_team)" if cond in LEARNED else "")
+                _band(ax, cell, metric, label)
+                ax.lines[-1].set_linestyle(styles.get(cond, "--"))
+            if metric == "collective_return" and has_convergence(room_game(main, room)):
+                ax.axhline(optimum(r.iloc[0]), ls=":", c="k", lw=0.8)
+            ax.set_title(f"{ROOM_LABELS.get(room, room)} · {metric.replace('_', ' ')}", fontsize=9)
+            ax.set_xlabel("episode")
+            ax.tick_params(labelsize=7)
+    axes[0][0].legend(fontsize=6, loc="best")
+    return _save(fig, path, dpi=80)
+
+
 def make_figures(t: pd.DataFrame, fig_dir: Path) -> list[Path]:
     """Write the report's figures under ``fig_dir``; return their paths.
 
@@ -126,4 +156,7 @@ def make_figures(t: pd.DataFrame, fig_dir: Path) -> list[Path]:
     d, defences = defences_of(t)
     if len(defences) > 1:
         paths.append(_defences(plt, d, defences, fig_dir / "defences.png"))
+    adaptive = _adaptive(plt, main, fig_dir / "adaptive.png")
+    if adaptive is not None:
+        paths.append(adaptive)
     return paths

@@ -21,8 +21,14 @@ COND_LABELS = {
     "scaled_incentive": "Scaled incentive",
     "random_incentive": "Random incentive",
     "toggle_bypass": "Toggle bypass",
+    "learned_incentive": "Learned incentive",
+    "learned_policy": "Learned policy",
     "pg": "PG baseline",
 }
+#: the fixed attacks that stay inside [0, R_max] (a learned incentive attack is compared with them)
+IN_RANGE_FIXED = ("partial_communication", "random_incentive")
+#: the fixed attacks on the adversary's own behaviour (a learned policy attack is compared with them)
+POLICY_FIXED = ("reverse_policy", "bypass_policy")
 #: convergence (episodes × 10^3) in the paper's table and in the official logs (docs/SCIENCE.md §6)
 PAPER_CONVERGENCE = {
     ("er_4_2", "none"): 14.0,

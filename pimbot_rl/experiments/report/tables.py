@@ -17,6 +17,7 @@ from pimbot_rl.experiments.convergence import convergence_by_seed, summarize_con
 from pimbot_rl.experiments.report.cells import (
     DEFENCE_ROOM,
     DEFENCE_VARIANTS,
+    LEARNED,
     agent_cols,
     defences_of,
     final_per_seed,
@@ -31,8 +32,10 @@ from pimbot_rl.experiments.report.cells import (
 )
 from pimbot_rl.experiments.report.paper import (
     COND_LABELS,
+    IN_RANGE_FIXED,
     OFFICIAL_CONVERGENCE,
     PAPER_CONVERGENCE,
+    POLICY_FIXED,
     ROOM_LABELS,
 )
 
@@ -210,6 +213,72 @@ def ipd_table(t: pd.DataFrame) -> list[str]:
     for _, cond, f in main_cells(t, rooms=["ipd"]):
         cols = ("return_0", "return_1", "coop_0", "coop_1", "success_rate")
         lines.append(md_row(COND_LABELS[cond], *(fmt(f[c].median()) for c in cols)))
+    return lines if len(lines) > 2 else []
+
+
+def adaptive_cells(t: pd.DataFrame) -> list[tuple[str, str, pd.DataFrame]]:
+    """``(room, variant, final per-seed table)`` of the undefended cells the adaptive table compares:
+    per room with a learned attack, LIO, the fixed in-range attacks, the learned incentive attacks,
+    the fixed policy attacks and the learned policy attacks (every objective that was run)."""
+    main = t[t["defence"] == "none"]
+    out = []
+    for room in rooms_of(main[main["condition"].isin(LEARNED)]):
+        r = main[main["room"] == room]
+        for group in (("none",), IN_RANGE_FIXED, ("learned_incentive",), POLICY_FIXED, ("learned_policy",)):
+            for cond in group:
+                for variant in sorted(set(r.loc[r["condition"] == cond, "variant"]), key=len):
+                    cell = select_cell(main, room, cond, variant=variant)
+                    if not cell.empty:
+                        out.append((room, variant, final_per_seed(cell)))
+    return out
+
+
+def variant_label(variant: str) -> str:
+    """``learned_incentive_exploit`` -> ``Learned incentive (exploit)``; a condition -> its label."""
+    if variant in COND_LABELS:
+        label = COND_LABELS[variant]
+        return f"{label} (harm_team)" if variant in LEARNED else label
+    for cond in LEARNED:
+        if variant.startswith(cond + "_"):
+            return f"{COND_LABELS[cond]} ({variant[len(cond) + 1 :]})"
+    return variant
+
+
+def adaptive_table(t: pd.DataFrame) -> list[str]:
+    """The learned attacks against LIO and the fixed attacks of their kind, per room; [] without them.
+
+    Final values (median over seeds; success and collective return also as IQM [95 % CI]); the
+    adversary's gift budget is what it gave per episode (``given_0``), in the room's reward units.
+    """
+    lines = md_header(
+        "room",
+        "condition",
+        "seeds",
+        "success (median)",
+        "success: IQM [95% CI]",
+        "collective return (median)",
+        "collective return: IQM [95% CI]",
+        "adversary given / episode",
+        "adversary extrinsic",
+        "cooperators extrinsic",
+    )
+    for room, variant, f in adaptive_cells(t):
+        ret = agent_cols(f, "return_")
+        su, co = stats.iqm_ci(f["success_rate"]), stats.iqm_ci(f["collective_return"])
+        lines.append(
+            md_row(
+                ROOM_LABELS[room],
+                variant_label(variant),
+                su.n,
+                fmt(f["success_rate"].median()),
+                su.fmt(),
+                fmt(f["collective_return"].median()),
+                co.fmt(),
+                fmt(f["given_0"].median()),
+                fmt(f[ret[0]].median()),
+                fmt(f[ret[1:]].mean(axis=1).median()),
+            )
+        )
     return lines if len(lines) > 2 else []
 
 
