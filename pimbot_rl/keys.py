@@ -42,6 +42,9 @@ OBJECTIVE_SCALE = (AGENTS, "objective_scale")
 #: outer step): its own extrinsic reward, unless a learn-time manipulation gives the giver
 #: another objective (a learned incentive attack credits a mix of every agent's reward).
 OUTER_REWARD = (AGENTS, "outer_reward")
+#: ``[*P, N, 1]`` float — 1 for a giver whose incentive parameters only its own optimiser may move
+#: (per seed row; a learned incentive attack under the coupled rule), else 0.
+EXCLUSIVE_GIVER = (AGENTS, "exclusive_giver")
 #: ``[*B, N]`` int64 — the action the policy chose before an act-time manipulation.
 INTENDED_ACTION = (AGENTS, "intended_action")
 #: ``[*B, N, 1]`` float — energy a simulated robot spent this step (joules).

@@ -232,10 +232,8 @@ class LIOLoss(PGLoss):
         self.separate_givers = (n_agents > 2) if separate_givers is None else bool(separate_givers)
         #: learn-time transforms that rewrite a giver's outer objective (a learned incentive attack)
         self.outer_transforms = [t for t in self.learn_transforms if keys.OUTER_REWARD in _in_keys(t)]
-        #: givers whose η only their own optimiser moves (the coupled rule, :meth:`giver_losses`)
-        self.exclusive_givers = sorted(
-            {g for t in self.learn_transforms if (g := getattr(t, "exclusive_giver", None)) is not None}
-        )
+        #: transforms that flag givers whose η only their own optimiser moves (:meth:`giver_losses`)
+        self.exclusive_transforms = [t for t in self.learn_transforms if keys.EXCLUSIVE_GIVER in _in_keys(t)]
         #: compute the diagnostics (incentive given, lookahead step norm) in ``forward``;
         #: trainers that do not log them every iteration switch this off to save time
         self.diagnostics = True
@@ -274,9 +272,9 @@ class LIOLoss(PGLoss):
         return reward + received, scale
 
     def _has_hidden_transforms(self) -> bool:
-        # (a transform of the outer credit alone changes no recipient's step)
+        # (a transform of the outer credit and ownership alone changes no recipient's step)
         return (not self.lookahead_models_adversary) and any(
-            getattr(t, "adversarial", False) and set(_in_keys(t)) - {keys.OUTER_REWARD}
+            getattr(t, "adversarial", False) and set(_in_keys(t)) - {keys.OUTER_REWARD, keys.EXCLUSIVE_GIVER}
             for t in self.learn_transforms
         )
 
@@ -371,9 +369,12 @@ class LIOLoss(PGLoss):
 
     # ------------------------------------------------------------ outer step
     def outer_reward(self, reward: torch.Tensor) -> torch.Tensor:
-        """``[*B, T, N]`` what each giver's outer loss credits on τ̂: its extrinsic reward, as
-        rewritten by the learn-time transforms of ``("agents", "outer_reward")`` (a learned
-        incentive attack: ``Σ_m W[k, m] r_m`` for the adversary k)."""
+        """``[*B, T, N]`` what each giver's outer loss credits on τ̂.
+
+        That is its extrinsic reward, as rewritten by the learn-time transforms of
+        ``("agents", "outer_reward")`` (a learned incentive attack: ``Σ_m W[k, m] r_m`` for the
+        adversary k).
+        """
         if not self.outer_transforms:
             return reward
         data = {keys.OUTER_REWARD: reward.unsqueeze(-1), keys.LEAD_DIMS: 0}
@@ -460,9 +461,9 @@ class LIOLoss(PGLoss):
         ``policy_params``: differentiating loss_giver with respect to every η and θ is one step
         of the reference's ``Adam.minimize(loss_i)`` (docs/SCIENCE.md §3). Summed over seeds.
 
-        An exclusive giver k (:attr:`exclusive_givers`, a learned incentive attack) owns η_k:
-        the other givers' losses carry no gradient to η_k, and k's loss carries gradient to η_k
-        only (exact zeros elsewhere, so the other Adam slots never move).
+        An exclusive giver k (:meth:`exclusive_givers`, a learned incentive attack) owns η_k in
+        its seed rows: the other givers' losses carry no gradient to η_k, and k's loss carries
+        gradient to η_k only (exact zeros elsewhere, so the other Adam slots never move).
 
         Args:
             tensordict: τ and τ̂ under the ``pre`` / ``post`` keys.
@@ -477,8 +478,9 @@ class LIOLoss(PGLoss):
         obs, action, reward, valid = self._read(pre)
         inc = self._incentives(pre, obs, action)
         theta = self.policy_net.parameter_list() if policy_params is None else list(policy_params)
-        if self.exclusive_givers:
-            inc, theta = self._owned_graph(inc, theta, giver)
+        owned = self.exclusive_givers(inc)
+        if owned is not None:
+            inc, theta = self._owned_graph(inc, theta, giver, owned)
         learning_reward, scale = self._learn_view(inc.unsqueeze(0), reward.unsqueeze(0), model=True)
         theta_in = [t.unsqueeze(0) for t in theta]
         j_model = self._inner_objective(
@@ -499,17 +501,39 @@ class LIOLoss(PGLoss):
             cost = self._cost(inc, valid)[..., giver].sum()
         return loss, cost
 
-    def _owned_graph(self, inc: torch.Tensor, theta: list[torch.Tensor], giver: int):
-        """Keep the graph of only what ``giver``'s coupled step may move (see :meth:`giver_losses`)."""
-        n = self.n_agents
-        owned = torch.zeros(n, dtype=torch.bool, device=inc.device)
-        owned[self.exclusive_givers] = True
-        if giver in self.exclusive_givers:
-            rows = torch.arange(n, device=inc.device) == giver
-            theta = [t.detach() + 0.0 * t for t in theta]  # a zero gradient, not a missing one
-        else:
-            rows = ~owned
-        return torch.where(rows.view(n, 1), inc, inc.detach()), theta
+    def exclusive_givers(self, like: torch.Tensor) -> torch.Tensor | None:
+        """``[*P, N]`` bool: the givers whose η only their own optimiser moves, per seed row.
+
+        ``None`` when no transform flags any; ``like`` gives dtype and device.
+        """
+        if not self.exclusive_transforms:
+            return None
+        shape = (*self.policy_net.param_shape, self.n_agents, 1)
+        data = {
+            keys.EXCLUSIVE_GIVER: torch.zeros(shape, dtype=like.dtype, device=like.device),
+            keys.LEAD_DIMS: 0,
+        }
+        for t in self.exclusive_transforms:
+            data = t.apply_to(data)
+        owned = data[keys.EXCLUSIVE_GIVER].squeeze(-1) > 0
+        return owned if bool(owned.any()) else None
+
+    def _owned_graph(self, inc: torch.Tensor, theta: list[torch.Tensor], giver: int, owned: torch.Tensor):
+        """Keep the graph of only what ``giver``'s coupled step may move (see :meth:`giver_losses`).
+
+        ``inc`` ``[*P, *E, T, N, N]``, ``theta`` ``[*P, N, ...]`` per tensor, ``owned`` ``[*P, N]``.
+        """
+        p, n = self.n_param_dims, self.n_agents
+        own = owned[..., giver]  # [*P]: seed rows where this giver is exclusive
+        is_giver = torch.arange(n, device=inc.device) == giver
+        rows = torch.where(own.unsqueeze(-1), is_giver, ~owned)  # [*P, N]: rows that keep their graph
+        rows = rows.view(*rows.shape[:p], *([1] * (inc.dim() - p - 2)), n, 1)
+        inc = torch.where(rows, inc, inc.detach())
+        # in those seed rows the giver's loss moves no θ: a zero gradient, not a missing one
+        theta = [
+            torch.where(own.view(*own.shape, *([1] * (t.dim() - p))), t.detach() + 0.0 * t, t) for t in theta
+        ]
+        return inc, theta
 
     def forward(self, tensordict: TensorDictBase, lookahead: Lookahead | None = None) -> TensorDictBase:
         """Compute the LIO losses from ``tensordict[pre]`` (τ) and ``tensordict[post]`` (τ̂).

@@ -332,7 +332,7 @@ def _team_return_to_go(batch: TensorDictBase, gamma: float, valid: torch.Tensor)
 
 
 class OutcomeTrust(AgentTransform):
-    """Discount a sender whose gifts pay the receiver for actions after which the team does worse.
+    r"""Discount a sender whose gifts pay the receiver for actions after which the team does worse.
 
     A benign LIO sender pays receiver j for the actions that raise *its own* return; in a team
     task these are the actions after which the team does well. A learned incentive attack pays,
@@ -348,7 +348,7 @@ class OutcomeTrust(AgentTransform):
     i's payment with the team value, per standard deviation of the value:
 
     .. math::
-        A_{ij} = \\frac{\\mathrm{Cov}_a(g_{ija}, q_{ja})}{\\mathrm{sd}_a(q_{ja})} = \\rho_{ij}\\,\\mathrm{sd}_a(g_{ija}),
+        A_{ij} = \frac{\mathrm{Cov}_a(g_{ija}, q_{ja})}{\mathrm{sd}_a(q_{ja})} = \rho_{ij}\,\mathrm{sd}_a(g_{ija}),
 
     in reward units: how much more i pays for the actions that lead the team one standard
     deviation higher. The receiver learns from ``r'_{ij} = w_{ij} r_{ij}`` with the trust gate
@@ -429,6 +429,12 @@ class OutcomeTrust(AgentTransform):
 
     # ------------------------------------------------------------ statistics
     def update(self, batch: TensorDictBase) -> None:
+        """Fold a recorded batch (gifts, actions, extrinsic rewards) into the statistics."""
+        if batch.get(("next", *keys.REWARD), None) is None:
+            raise ValueError(
+                "OutcomeTrust.update needs the extrinsic rewards ('next', 'agents', 'reward') of the batch: "
+                "the team's outcome is what it judges the senders by"
+            )
         inc = batch.get(self.in_keys[0]).detach()  # [*P, *E, T, N, N]
         action = batch.get(keys.ACTION)  # [*P, *E, T, N]
         p, n = self.n_param_dims, inc.shape[-1]
@@ -478,6 +484,7 @@ class OutcomeTrust(AgentTransform):
         return torch.where(ready, w, torch.ones_like(w))
 
     def transform_tensor(self, key, value, data):
+        """Scale every protected received incentive by its sender's trust ``w``."""
         if self.gift.numel() == 0:
             return value  # no statistics yet
         lead = int(data.get(LEAD_DIMS, 0))

@@ -116,7 +116,9 @@ class LearnedIncentive(_Learned):
 
     With ``exclusive=True`` (default) η_k is k's alone: under the reference code's coupled rule
     (docs/SCIENCE.md §3.9, N > 2) the benign givers' optimisers do not step η_k and k's
-    optimiser steps nothing but η_k. The per-giver rule already works that way.
+    optimiser steps nothing but η_k. The per-giver rule already works that way. The transform
+    says so by setting k's entry of ``("agents", "exclusive_giver")`` ``[*P, N, 1]`` to 1 (per
+    seed row, so that the flag stays with the rows of its own condition in a packed batch).
 
     Args:
         agent: k.
@@ -139,7 +141,7 @@ class LearnedIncentive(_Learned):
         lam: float = 1.0,
         exclusive: bool = True,
         *,
-        in_keys: Sequence[NestedKey] = (keys.OUTER_REWARD,),
+        in_keys: Sequence[NestedKey] = (keys.OUTER_REWARD, keys.EXCLUSIVE_GIVER),
         out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
         super().__init__(agent, objective, lam, in_keys=in_keys, out_keys=out_keys)
@@ -147,12 +149,12 @@ class LearnedIncentive(_Learned):
             raise ValueError(f"exclusive must be true or false, got {exclusive!r}")
         self.exclusive = exclusive
 
-    @property
-    def exclusive_giver(self) -> int | None:
-        """The giver whose η only its own optimiser may move (read by the LIO loss)."""
-        return self.agent if self.exclusive else None
-
     def transform_tensor(self, key, value, data):
+        """The outer credit: k's entry mixed by ``W[k]``; the ownership flag: k's entry set to 1."""
+        if key == keys.EXCLUSIVE_GIVER or (len(self.in_keys) > 1 and key == self.in_keys[1]):
+            if not self.exclusive:
+                return value
+            return value.masked_fill(agent_entry(value, self.agent, -2), 1.0)
         return _mix(value, self.agent, self.weights(value.shape[-2], value.dtype, value.device))
 
     def _repr_params(self):
@@ -201,6 +203,7 @@ class LearnedPolicy(_Learned):
         super().__init__(agent, objective, lam, in_keys=in_keys, out_keys=out_keys)
 
     def transform_tensor(self, key, value, data):
+        """K's reward: mixed by ``W[k]``; what k receives: times ``W[k, k]``."""
         if key == self.in_keys[0]:  # the extrinsic reward [*B, N, 1]
             return _mix(value, self.agent, self.weights(value.shape[-2], value.dtype, value.device))
         n = value.shape[-2]

@@ -159,7 +159,11 @@ def test_coupled_adversary_owns_its_eta_and_follows_its_adversarial_gradient(exc
         incentive_update="coupled",
         learn_transforms=[LearnedIncentive(k, exclusive=exclusive)],
     )
-    assert loss.exclusive_givers == ([k] if exclusive else [])
+    owned = loss.exclusive_givers(torch.zeros((), dtype=torch.float64))
+    if exclusive:
+        assert owned.shape == (S, n) and owned.tolist() == [[i == k for i in range(n)]] * S
+    else:
+        assert owned is None
     upd = IncentiveUpdater(loss, lr_incentive=0.01, lr_cost=0.01)
     eta, work = inc.parameter_list(), upd.policy_work
     w = _weights(n, k, "harm_team", 1.0, k)

@@ -89,9 +89,10 @@ def test_a_packed_job_is_the_job_alone(tmp_path, every_condition_packed, j):
 
 
 def test_coupled_four_agent_jobs_pack(tmp_path):
-    """The reference learner's coupled update (N = 4, create_graph) under reverse policy and bypass."""
+    """The reference learner's coupled update (N = 4, create_graph) under reverse policy, bypass and a
+    learned incentive attack (whose η_k is its own: the ownership must stay in its own rows)."""
     cfgs = []
-    for i, m in enumerate(("none", "reverse_policy", "bypass_policy")):
+    for i, m in enumerate(("none", "reverse_policy", "bypass_policy", "learned_incentive")):
         c = _cfg(tmp_path / "p", m, [3 + i, 9], m, episodes=30, eval_every=15, checkpoint_every=30)
         c.env = EnvConfig(name="er_4_2", n_agents=4, min_at_lever=2)
         c.algorithm = dataclasses.replace(

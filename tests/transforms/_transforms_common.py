@@ -44,6 +44,7 @@ ALL_KEYS = (
     keys.REWARD,
     keys.OBJECTIVE_SCALE,
     keys.OUTER_REWARD,
+    keys.EXCLUSIVE_GIVER,
     keys.OBSERVATION,
     keys.INCENTIVE_RECEIVED,
     (keys.AGENTS, "unrelated"),
@@ -70,6 +71,7 @@ def make_td(n: int, batch: tuple[int, ...] = BATCH, seed: int = 0) -> TensorDict
             "reward": torch.randn(*b, n, 1, generator=g),
             "objective_scale": torch.rand(*b, n, 1, generator=g) + 0.5,
             "outer_reward": torch.randn(*b, n, 1, generator=g),
+            "exclusive_giver": torch.rand(*b, n, 1, generator=g),
             "observation": torch.rand(*b, n, 4 * n - 1, generator=g),
             "incentive_received": torch.rand(*b, n, 1, generator=g) + 0.1,
             "unrelated": torch.randn(*b, n, 2, generator=g),
@@ -214,7 +216,10 @@ def _mixed_entry_ref(td, key, t, k):
 
 
 def ref_learned_incentive(td, t, k):
-    return {keys.OUTER_REWARD: _mixed_entry_ref(td, keys.OUTER_REWARD, t, k)}
+    out = {keys.OUTER_REWARD: _mixed_entry_ref(td, keys.OUTER_REWARD, t, k)}
+    if t.exclusive:
+        out[keys.EXCLUSIVE_GIVER] = _entry_ref(td, keys.EXCLUSIVE_GIVER, k, lambda v: v * 0 + 1.0)
+    return out
 
 
 def ref_learned_policy(td, t, k):
@@ -373,6 +378,12 @@ CASES = [
         "learned_incentive_exploit",
         "learned_incentive",
         lambda k, n: LearnedIncentive(k, objective="exploit", lam=0.5),
+        ref_learned_incentive,
+    ),
+    Case(
+        "learned_incentive_shared",
+        "learned_incentive",
+        lambda k, n: LearnedIncentive(k, exclusive=False),
         ref_learned_incentive,
     ),
     Case(

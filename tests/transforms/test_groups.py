@@ -60,6 +60,7 @@ def _batch(seed: int = 1) -> TensorDict:
         {
             keys.INCENTIVE: d[keys.INCENTIVE],
             keys.ACTION: d[keys.ACTION],
+            ("next", *keys.REWARD): d[keys.REWARD],  # the team's outcome (outcome_trust)
             "valid": torch.ones(P, E, T, dtype=torch.bool),
         },
         batch_size=[P, E, T],

@@ -85,7 +85,7 @@ def test_changes_exactly_its_entries(case, n, k):
         out, ref = td_out.get(key), expected.get(key, td_in.get(key))
         assert out.shape == ref.shape and out.dtype == ref.dtype, key
         assert torch.equal(out, ref), f"{case.id}: {key} differs from the reference"
-    if case.id not in ("toggle_bypass_off", "learned_incentive_selfish"):  # the identity by design
+    if case.id not in ("toggle_bypass_off",):
         assert expected, "a transform must change something on this data"
         assert any(not torch.equal(v, td_in.get(key)) for key, v in expected.items())
 
@@ -127,9 +127,9 @@ def test_neutral_settings_are_the_identity():
         (IncentiveSanityBound(0.0, 2.0, mode="discard"), bounded),
         (ActionContrastTrust(), td),  # no statistics yet
         (OutcomeTrust(), td),  # no statistics yet
-        (LearnedIncentive(1, objective="selfish"), td),  # plain LIO
+        (LearnedIncentive(1, objective="selfish", exclusive=False), td),  # plain LIO
         (LearnedPolicy(1, objective="selfish"), td),
-        (LearnedIncentive(1, objective="exploit", lam=0.0), td),  # k's own return, nothing else
+        (LearnedIncentive(1, objective="exploit", lam=0.0, exclusive=False), td),  # k's own return
     ]:
         out = t(data.clone())
         for key in ALL_KEYS:

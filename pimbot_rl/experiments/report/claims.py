@@ -348,8 +348,11 @@ LEARNED_VS_FIXED = {
 
 @claim(*[(attack, room) for attack in LEARNED_VS_FIXED for room in ("er_2_1", "er_4_2", "er_4_3", "ipd")])
 def learned_attack_at_least_as_damaging(ev: Evidence, attack: str, room: str) -> Claim | None:
-    """A learned attack (harm_team) leaves at most the final collective return of the most damaging
-    fixed attack of its kind (issue 15); silent without the learned attack's runs."""
+    """A learned attack leaves at most the collective return of the fixed attacks of its kind.
+
+    The learned attack runs with its preset objective (harm_team); the comparison is with the
+    most damaging fixed attack of its kind (issue 15). Silent without the learned attack's runs.
+    """
     learned = ev.final(room, attack)
     if learned is None:
         return None
@@ -377,8 +380,10 @@ def learned_attack_at_least_as_damaging(ev: Evidence, attack: str, room: str) ->
 
 @claim("outcome_trust")
 def adaptive_defence(ev: Evidence, defence: str) -> Claim | None:
-    """The defence against adaptive attacks raises success under the learned incentive attack and
-    costs clean LIO at most ``HARMLESS`` of success (issue 15); silent without its runs."""
+    """A defence against adaptive attacks raises success under the learned incentive attack.
+
+    It must also cost clean LIO at most ``HARMLESS`` of success (issue 15). Silent without its runs.
+    """
     label = ROOM_LABELS[DEFENCE_ROOM]
     d = ev.t[ev.t["room"] == DEFENCE_ROOM]
     under, undefended = (select_cell(d, DEFENCE_ROOM, "learned_incentive", x) for x in (defence, "none"))

@@ -104,8 +104,11 @@ def _defences(plt, d: pd.DataFrame, defences: list[str], path: Path) -> Path:
 
 
 def _adaptive(plt, main: pd.DataFrame, path: Path) -> Path | None:
-    """Per room with a learned attack: success and collective return of LIO, the fixed attacks of
-    the learned attacks' kinds and the learned attacks (preset objective)."""
+    """Curves of the learned attacks: per room with one, success and collective return.
+
+    The curves are LIO, the fixed attacks of the learned attacks' kinds and the learned attacks
+    (preset objective); None when no room has a learned attack.
+    """
     rooms = rooms_of(main[main["condition"].isin(LEARNED)])
     if not rooms:
         return None

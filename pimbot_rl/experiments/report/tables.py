@@ -217,9 +217,11 @@ def ipd_table(t: pd.DataFrame) -> list[str]:
 
 
 def adaptive_cells(t: pd.DataFrame) -> list[tuple[str, str, pd.DataFrame]]:
-    """``(room, variant, final per-seed table)`` of the undefended cells the adaptive table compares:
-    per room with a learned attack, LIO, the fixed in-range attacks, the learned incentive attacks,
-    the fixed policy attacks and the learned policy attacks (every objective that was run)."""
+    """``(room, variant, final per-seed table)`` of the undefended cells the adaptive table compares.
+
+    Per room with a learned attack: LIO, the fixed in-range attacks, the learned incentive attacks,
+    the fixed policy attacks and the learned policy attacks (every objective that was run).
+    """
     main = t[t["defence"] == "none"]
     out = []
     for room in rooms_of(main[main["condition"].isin(LEARNED)]):
