@@ -97,6 +97,13 @@ def _parser() -> argparse.ArgumentParser:
         "next to this grid's for the claims that are close, e.g. "
         "reproduce --report-only --out runs/reproduce --extra-seeds runs/reproduce-s30",
     )
+    p.add_argument(
+        "--adaptive",
+        action="store_true",
+        help="add the learned (adaptive) attacks of docs/SCIENCE.md §4c: learned_incentive and learned_policy "
+        "(harm_team) and random incentives in [0, R_max] in every room of --rooms, and on ER(2,1) (unless "
+        "--no-defences) both learned attacks under every defence and clean LIO under outcome_trust",
+    )
     p.add_argument("--no-defences", action="store_true", help="skip the defence runs")
     p.add_argument("--no-baseline", action="store_true", help="skip the PG baseline run")
     p.add_argument("--report-only", action="store_true", help="only (re)build the report from existing runs")
@@ -106,7 +113,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def cmd_reproduce(argv: Sequence[str]) -> None:
     """``pimbot-rl reproduce``: run (or resume) the paper's grid, then write the report."""
-    from pimbot_rl.experiments.grid import HYDRA_LAUNCHERS, LOCAL_LAUNCHERS, paper_grid
+    from pimbot_rl.experiments.grid import (
+        HYDRA_LAUNCHERS,
+        LOCAL_LAUNCHERS,
+        adaptive_grid,
+        merge_jobs,
+        paper_grid,
+    )
 
     p = _parser()
     args = p.parse_args(list(argv))
@@ -148,6 +161,15 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         baseline_room=None if args.no_baseline else "er_2_1",
         algorithm=args.algorithm,
     )
+    if args.adaptive:
+        adaptive = adaptive_grid(
+            args.rooms,
+            episodes=episodes,
+            n_seeds=seeds,
+            defence_room=None if args.no_defences else "er_2_1",
+            algorithm=args.algorithm,
+        )
+        jobs = merge_jobs(jobs, adaptive)
     if args.list:
         for j in jobs:
             print(j.name, " ".join(j.overrides))

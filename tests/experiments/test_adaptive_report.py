@@ -71,3 +71,24 @@ def test_adaptive_jobs_share_the_paper_grids_runs():
     )
     assert "er_2_1__learned_policy__outcome_trust__lio_reference" in names
     assert not any(n.startswith("ipd__") and n.count("__") > 2 for n in names)  # defences: one room only
+
+
+def test_reproduce_adaptive_lists_the_learned_jobs_once(capsys):
+    from pimbot_rl.cli import main
+
+    base = ["reproduce", "--list", "--rooms", "er_2_1", "--conditions", "none", "--no-baseline"]
+    main(base)
+    plain = {line.split()[0] for line in capsys.readouterr().out.strip().splitlines()}
+    main([*base, "--adaptive"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    names = [line.split()[0] for line in lines]
+    assert len(names) == len(set(names))  # shared jobs appear once
+    assert plain < set(names)
+    assert not any("learned" in n for n in plain)
+    assert {
+        "er_2_1__learned_incentive__lio_reference",
+        "er_2_1__learned_policy__outcome_trust__lio_reference",
+        "er_2_1__none__outcome_trust__lio_reference",
+    } <= set(names)
+    li = next(line for line in lines if line.startswith("er_2_1__learned_incentive__lio_reference "))
+    assert "manipulation=learned_incentive" in li and "n_seeds=10" in li
