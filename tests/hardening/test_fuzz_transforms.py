@@ -34,6 +34,9 @@ from pimbot_rl.transforms import (
     BypassPolicy,
     FakeIncentive,
     IncentiveSanityBound,
+    LearnedIncentive,
+    LearnedPolicy,
+    OutcomeTrust,
     PartialCommunication,
     RandomIncentive,
     ReversePolicy,
@@ -110,6 +113,17 @@ def _build(draw, name: str, k: int, n: int):
             st.one_of(st.none(), st.lists(st.integers(0, n - 1), min_size=1, max_size=n, unique=True))
         )
         return ActionContrastTrust(n_actions=N_ACTIONS, warmup=draw(st.integers(0, 5)), receivers=receivers)
+    if name in ("learned_incentive", "learned_policy"):
+        objective = draw(st.sampled_from(["harm_team", "selfish", "exploit"]))
+        lam = draw(st.floats(0, 10))
+        if name == "learned_incentive":
+            return LearnedIncentive(k, objective=objective, lam=lam, exclusive=draw(st.booleans()))
+        return LearnedPolicy(k, objective=objective, lam=lam)
+    if name == "outcome_trust":
+        receivers = draw(
+            st.one_of(st.none(), st.lists(st.integers(0, n - 1), min_size=1, max_size=n, unique=True))
+        )
+        return OutcomeTrust(n_actions=N_ACTIONS, warmup=draw(st.integers(0, 5)), receivers=receivers)
     raise AssertionError(f"no fuzz builder for {name}: add one")  # a new transform must be fuzzed
 
 
@@ -125,7 +139,7 @@ def _changeable(name: str, t, key, value: torch.Tensor, k: int, n: int) -> torch
         m = torch.zeros(n, n, dtype=torch.bool)
         if name in ("fake_incentive", "scaled_incentive", "random_incentive"):
             m[k] = True
-        elif name in ("partial_communication", "reverse_policy"):
+        elif name in ("partial_communication", "reverse_policy", "learned_policy"):
             m[:, k] = True  # the whole column k (its diagonal entry is no incentive anyway)
             return m
         else:  # defences: the protected receivers' columns

@@ -38,8 +38,16 @@ PARITY_CASES = {
         "scaled_incentive": {},
         "random_incentive": {},
         "toggle_bypass": {"period": 2, "start_bypassed": False, "ipd": {"action": 1, "period": 2}},
+        # learn-time attacks: the act step must still be the env's (they change what k learns for)
+        "learned_incentive": {},
+        "learned_policy": {},
     },
-    "defence": {"none": {}, "sanity_bound": {}, "contrast_trust": {"warmup": 1}},
+    "defence": {
+        "none": {},
+        "sanity_bound": {},
+        "contrast_trust": {"warmup": 1},
+        "outcome_trust": {"warmup": 1},
+    },
 }
 #: keys of env.rollout that the trainer does not record: the env's own bookkeeping, i.e. the
 #: root copies of every observation (from the reset or the previous step), the next step's
