@@ -319,10 +319,18 @@ class ActionContrastTrust(AgentTransform):
 _OUTCOME_STATS = ("gift", "value", "action_count", "count")
 
 
-def _team_return_to_go(batch: TensorDictBase, gamma: float, valid: torch.Tensor) -> torch.Tensor:
-    """``[*P, *E, T]`` discounted return-to-go of the team's summed extrinsic reward."""
+def _team_return_to_go(
+    batch: TensorDictBase, gamma: float, valid: torch.Tensor, n_param_dims: int
+) -> torch.Tensor:
+    """``[*P, *E, T]`` discounted return-to-go of the team's summed extrinsic reward.
+
+    The last batch dim is time; a batch with no dim beyond the seed dims is one step (its
+    return is its reward).
+    """
     reward = batch.get(("next", *keys.REWARD))  # [*P, *E, T, N, 1]
     team = reward.squeeze(-1).sum(-1) * valid  # [*P, *E, T]
+    if team.dim() <= n_param_dims:
+        return team
     out = torch.zeros_like(team)
     running = torch.zeros_like(team[..., 0])
     for t in range(team.shape[-1] - 1, -1, -1):
@@ -445,7 +453,7 @@ class OutcomeTrust(AgentTransform):
             self.action_count = torch.zeros((*shape, self.n_actions), device=inc.device)
             self.count = torch.zeros(shape, device=inc.device)
         valid = _valid(batch, action.shape[:-1]).to(inc.device).to(inc.dtype)
-        ret = _team_return_to_go(batch, self.gamma, valid).to(inc.dtype)  # [*P, *E, T]
+        ret = _team_return_to_go(batch, self.gamma, valid, p).to(inc.dtype)  # [*P, *E, T]
         w = torch.nn.functional.one_hot(action, self.n_actions).to(inc.dtype) * valid[..., None, None]
         red = tuple(range(p, action.dim() - 1))
 

@@ -62,6 +62,8 @@ def problems(draw):
         keys.ACTION: torch.randint(0, N_ACTIONS, (*lead, n), generator=g),
         keys.REWARD: (torch.randn(*lead, n, 1, generator=g, dtype=torch.float64) * scale).to(dtype),
         keys.OBJECTIVE_SCALE: torch.ones(*lead, n, 1, dtype=dtype),
+        keys.OUTER_REWARD: (torch.randn(*lead, n, 1, generator=g, dtype=torch.float64) * scale).to(dtype),
+        keys.EXCLUSIVE_GIVER: torch.zeros(*lead, n, 1, dtype=dtype),
         keys.INCENTIVE_RECEIVED: (torch.rand(*lead, n, 1, generator=g, dtype=torch.float64) * scale).to(
             dtype
         ),
@@ -118,7 +120,8 @@ def _build(draw, name: str, k: int, n: int):
         lam = draw(st.floats(0, 10))
         if name == "learned_incentive":
             return LearnedIncentive(k, objective=objective, lam=lam, exclusive=draw(st.booleans()))
-        return LearnedPolicy(k, objective=objective, lam=lam)
+        key = draw(st.sampled_from([keys.INCENTIVE, keys.INCENTIVE_RECEIVED]))
+        return LearnedPolicy(k, objective=objective, lam=lam, in_keys=[keys.REWARD, key])
     if name == "outcome_trust":
         receivers = draw(
             st.one_of(st.none(), st.lists(st.integers(0, n - 1), min_size=1, max_size=n, unique=True))
@@ -160,9 +163,13 @@ def _changeable(name: str, t, key, value: torch.Tensor, k: int, n: int) -> torch
 def test_transforms_only_change_what_they_name(name, problem, data):
     n, k, lead, inputs = problem
     t = _build(data.draw, name, k, n)
-    if isinstance(t, ActionContrastTrust):
+    if isinstance(t, (ActionContrastTrust, OutcomeTrust)):  # a defence judges by what it has seen
         batch = TensorDict(
-            {keys.INCENTIVE: inputs[keys.INCENTIVE].float(), keys.ACTION: inputs[keys.ACTION]},
+            {
+                keys.INCENTIVE: inputs[keys.INCENTIVE].float(),
+                keys.ACTION: inputs[keys.ACTION],
+                ("next", *keys.REWARD): inputs[keys.REWARD].float(),
+            },
             batch_size=inputs[keys.ACTION].shape[:-1],
         )
         t.update(batch)
@@ -209,6 +216,13 @@ def test_transforms_only_change_what_they_name(name, problem, data):
         factor = torch.where(serving, t.up, t.down).to(inc_in.dtype)
         want = inc_in[..., k, :] * factor
         torch.testing.assert_close(inc[..., k, :][..., row[k]], want[..., row[k]])
+    elif name in ("learned_incentive", "learned_policy"):  # k's entry is Σ_m W[k, m] r_m
+        key = keys.OUTER_REWARD if name == "learned_incentive" else keys.REWARD
+        want = (originals[key].double().squeeze(-1) * t.weights(n, torch.float64)).sum(-1)
+        tol = 1e-5 * float(originals[key].double().abs().sum(-2).max()) + 1e-30
+        torch.testing.assert_close(out[key][..., k, 0].double(), want, rtol=1e-5, atol=tol)
+        if name == "learned_incentive":
+            assert bool((out[keys.EXCLUSIVE_GIVER][..., k, 0] == float(t.exclusive)).all())
     elif name == "random_incentive":
         vals = inc[..., row]
         assert bool(((vals >= t.low) & (vals <= t.high)).all())
