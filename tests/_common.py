@@ -12,9 +12,12 @@ from typing import Any
 
 import pandas as pd
 import torch
+import yaml
 from tensordict import TensorDict
 
 from pimbot_rl.trainers import TrainConfig, Trainer
+from pimbot_rl.trainers.io import write_status
+from pimbot_rl.trainers.trainer import metric_columns
 
 #: the fields of a test run that are not the config's defaults: LIO on ER(2,1), 2 seeds, 10
 #: episodes evaluated every 5 on 2 episodes, no progress bar (checkpoint: only at the end)
@@ -84,3 +87,51 @@ def ipd_episode() -> TensorDict:
         [[[0.0, 1.0], [0.0, 0.0]]] * 4,
         terminated_at=99,
     )
+
+
+def fake_run(
+    root,
+    name,
+    *,
+    env="er_2_1",
+    manipulation="none",
+    seeds=(0, 1),
+    curve=None,
+    status="complete",
+    defence="none",
+    n_evals=10,
+    every=100,
+    manipulation_args=None,
+):
+    """A complete run dir under ``root/name`` with a synthetic eval.csv (``curve(seed, k)``: collective return of evaluation k, one every ``every`` episodes; the report tests that read claims of such short runs use the ``claims_at_any_length`` fixture)."""
+    run = root / name
+    run.mkdir(parents=True)
+    n_agents, m = {"er_2_1": (2, 1), "er_4_2": (4, 2)}.get(env, (2, 1))
+    cfg = TrainConfig.from_dict(
+        {
+            "env": {"name": env, "n_agents": n_agents, "min_at_lever": m},
+            "manipulation": {"name": manipulation, **(manipulation_args or {})},
+            "defence": {"name": defence},
+            "seeds": list(seeds),
+            "run_dir": str(run),
+        }
+    ).validate()
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict()))
+    cols = metric_columns("escape_room", n_agents)
+    rows = []
+    for s in seeds:
+        for k in range(n_evals):
+            r = curve(s, k) if curve else 0.0
+            row = dict.fromkeys(cols, 0.0)
+            row.update(
+                episode=every * (k + 1),
+                seed=s,
+                collective_return=r,
+                success_rate=min(1.0, max(0.0, r / 9)),
+                return_0=r * 0.6,
+                return_1=r * 0.4,
+            )
+            rows.append(row)
+    pd.DataFrame(rows, columns=cols).to_csv(run / "eval.csv", index=False)
+    write_status(run, status=status, episode=every * n_evals, episodes=every * n_evals, seeds=list(seeds))
+    return run

@@ -66,3 +66,15 @@ def one_intra_op_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def claims_at_any_length(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Give every claim a verdict on runs of any length (the synthetic runs are 1 000 episodes long).
+
+    The horizons themselves (``claims.NEEDS``: a claim on shorter runs is "not checked here")
+    are tested in tests/experiments/test_quick_run.py.
+    """
+    from pimbot_rl.experiments.report import claims
+
+    monkeypatch.setattr(claims, "NEEDS", {})

@@ -7,7 +7,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pimbot_rl.experiments.reproduce import DEFAULT_SEEDS, QUICK, default_root, reproduce, seed_counts
+from pimbot_rl.experiments.reproduce import (
+    DEFAULT_SEEDS,
+    PAPER_EPISODES,
+    QUICK,
+    default_root,
+    reproduce,
+    seed_counts,
+)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -23,8 +30,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick",
         action="store_true",
-        help=f"a small version of the same pipeline ({QUICK['n_seeds']} seeds x {QUICK['episodes']} "
-        "episodes), clearly labelled as such",
+        help=f"the first run (make run): {' and '.join(QUICK['rooms'])} under LIO, PG, the four manipulations "
+        f"and {', '.join(QUICK['defences'])} at {QUICK['n_seeds']} seeds x {QUICK['episodes']} episodes "
+        "(about 5 min on 2 cores), clearly labelled; the claims its runs are too short for are listed as "
+        "not checked here",
     )
     p.add_argument(
         "--out",
@@ -67,7 +76,11 @@ def _parser() -> argparse.ArgumentParser:
         "hydra.launcher.timeout_min=240 (needs --launcher other than local)",
     )
     p.add_argument(
-        "--rooms", nargs="+", default=list(ROOMS), choices=["er_2_1", "er_3_2", "er_4_2", "er_4_3", "ipd"]
+        "--rooms",
+        nargs="+",
+        default=None,
+        choices=["er_2_1", "er_3_2", "er_4_2", "er_4_3", "ipd"],
+        help=f"the rooms (default {' '.join(ROOMS)}; with --quick {' '.join(QUICK['rooms'])})",
     )
     p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     p.add_argument("--episodes", type=int, default=None)
@@ -131,6 +144,7 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
     from pimbot_rl.experiments.grid import (
         HYDRA_LAUNCHERS,
         LOCAL_LAUNCHERS,
+        ROOMS,
         adaptive_grid,
         merge_jobs,
         paper_grid,
@@ -138,8 +152,10 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
 
     p = _parser()
     args = p.parse_args(list(argv))
-    episodes = args.episodes or (QUICK["episodes"] if args.quick else 25000)
-    seeds = args.seeds or (QUICK["n_seeds"] if args.quick else DEFAULT_SEEDS)
+    episodes = (
+        args.episodes if args.episodes is not None else (QUICK["episodes"] if args.quick else PAPER_EPISODES)
+    )
+    seeds = args.seeds if args.seeds is not None else (QUICK["n_seeds"] if args.quick else DEFAULT_SEEDS)
     if episodes < 1 or seeds < 1:
         p.error("--episodes and --seeds must be >= 1")
     for extra in args.extra_seeds:
@@ -167,6 +183,11 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
             f"{seeds} grid would overwrite them: give it its own --out (and --extra-seeds to compare the two "
             "in one report)"
         )
+    if args.rooms is None:
+        args.rooms = list(QUICK["rooms"] if args.quick else ROOMS)
+    defence_kw = (
+        {"defences": QUICK["defences"], "defence_attacks": QUICK["defence_attacks"]} if args.quick else {}
+    )
     jobs = paper_grid(
         args.rooms,
         args.conditions,
@@ -175,6 +196,7 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         defence_room=None if args.no_defences else "er_2_1",
         baseline_room=None if args.no_baseline else "er_2_1",
         algorithm=args.algorithm,
+        **defence_kw,
     )
     if args.adaptive:
         adaptive = adaptive_grid(
@@ -212,8 +234,14 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         robots_dir=args.robots_dir,
     )
     print(f"report: {path}")
-    for c in claims:
+    shown = [c for c in claims if not (args.quick and c.missing_runs)]
+    for c in shown:
         print(c.line())
+    if len(shown) < len(claims):
+        print(
+            f"{len(claims) - len(shown)} more claim(s) need rooms this quick run does not train "
+            "(ER(4,2), ER(4,3)): `pimbot-rl reproduce` runs the full grid"
+        )
     if failed:
         print(f"{len(failed)} job(s) failed: " + ", ".join(r["job"] for r in failed), file=sys.stderr)
         raise SystemExit(1)

@@ -121,6 +121,18 @@ def condition_overrides(room: str, condition: str, algorithm: str = DEFAULT_ALGO
     return ov
 
 
+#: the defences of the paper grid's defence runs
+GRID_DEFENCES = ("sanity_bound", "contrast_trust")
+#: the attacks the defences face in the grid's defence runs (``none``: clean LIO, the defences' cost)
+DEFENCE_ATTACKS = {
+    "fake_incentive": ["manipulation=fake_incentive"],
+    "fake_incentive_c10": ["manipulation=fake_incentive", "manipulation.value=10"],
+    "scaled_incentive": ["manipulation=scaled_incentive"],
+    "random_incentive": ["manipulation=random_incentive"],
+    "none": ["manipulation=none"],
+}
+
+
 def paper_grid(
     rooms: Sequence[str] = ROOMS,
     conditions: Sequence[str] = CONDITIONS,
@@ -131,12 +143,15 @@ def paper_grid(
     baseline_room: str | None = "er_2_1",
     extra: Sequence[str] = (),
     algorithm: str = DEFAULT_ALGORITHM,
+    defences: Sequence[str] = GRID_DEFENCES,
+    defence_attacks: Sequence[str] | None = None,
 ) -> list[Job]:
     """The main grid (rooms × conditions) plus the defence runs on ``defence_room``.
 
-    Defence runs: the clean LIO result with each defence (must not hurt), and each incentive
-    attack — fake incentive with C = 50 and C = 10, the scaling attack, random incentives —
-    with no defence and with each defence. Baseline: independent PG on ``baseline_room``.
+    Defence runs: the clean LIO result with each of ``defences`` (must not hurt), and each
+    incentive attack of ``defence_attacks`` (default all of :data:`DEFENCE_ATTACKS`: fake
+    incentive with C = 50 and C = 10, the scaling attack, random incentives) with no defence
+    and with each defence. Baseline: independent PG on ``baseline_room``.
     Every LIO run uses the learner ``algorithm`` (``lio`` or ``lio_reference``); the job names
     of any learner but ``lio`` end with ``__<algorithm>`` (:func:`job_suffix`). The PG baseline
     is the same job for every learner.
@@ -154,15 +169,13 @@ def paper_grid(
         for cond in conditions
     ]
     if defence_room is not None:
-        attacks = {
-            "fake_incentive": ["manipulation=fake_incentive"],
-            "fake_incentive_c10": ["manipulation=fake_incentive", "manipulation.value=10"],
-            "scaled_incentive": ["manipulation=scaled_incentive"],
-            "random_incentive": ["manipulation=random_incentive"],
-            "none": ["manipulation=none"],
-        }
+        chosen = DEFENCE_ATTACKS if defence_attacks is None else tuple(defence_attacks)
+        unknown = [a for a in chosen if a not in DEFENCE_ATTACKS]
+        if unknown:
+            raise ValueError(f"unknown defence attack(s) {unknown}; known: {', '.join(DEFENCE_ATTACKS)}")
+        attacks = {a: ov for a, ov in DEFENCE_ATTACKS.items() if a in chosen}
         for attack, ov in attacks.items():
-            for defence in ("none", "sanity_bound", "contrast_trust"):
+            for defence in ("none", *defences):
                 name = f"{defence_room}__{attack}__{defence}{suffix}"
                 if defence == "none" and attack in conditions and defence_room in rooms:
                     continue  # already a cell of the main grid

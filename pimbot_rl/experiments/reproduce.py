@@ -16,7 +16,20 @@ from pathlib import Path
 
 from pimbot_rl.utils import git_commit
 
-QUICK = {"episodes": 1500, "n_seeds": 3}
+#: ``reproduce --quick``, the README's first run (``make run``): the paper's cells that fit about
+#: 5 minutes on 2 cores (ER(2,1) and the IPD under LIO, PG, the four manipulations and one
+#: defence, at the paper's 10 seeds) at the largest episode count that fits. The claims whose
+#: horizon (docs/results/HORIZONS.md) that count reaches are checked; the others are listed as
+#: not checked here.
+QUICK = {
+    "episodes": 15000,
+    "n_seeds": 10,
+    "rooms": ("er_2_1", "ipd"),
+    "defences": ("contrast_trust",),
+    "defence_attacks": ("fake_incentive", "none"),
+}
+#: the paper's protocol: episodes per job
+PAPER_EPISODES = 25000
 DEFAULT_SEEDS = 10
 #: options of ``reproduce`` whose value is a path: the report shows them as placeholders
 PATH_OPTIONS = {
@@ -67,6 +80,22 @@ def portable_command(argv: Sequence[str] | str, prog: str = "pimbot-rl reproduce
             out.append(place(None, tok))
         prev = tok
     return " ".join([prog, *(shlex.quote(t) for t in out)])
+
+
+def quick_protocol(seeds: int, episodes: int) -> str:
+    """The one line that says what a quick run is and why its episode count is what it is."""
+    rooms = " and ".join(("ER(2,1)" if r == "er_2_1" else r.upper()) for r in QUICK["rooms"])
+    why = (
+        f"the paper's {PAPER_EPISODES} episodes do not fit its 5-minute budget on 2 cores, and "
+        f"{QUICK['episodes']} is the largest count that does (docs/results/HORIZONS.md)"
+        if episodes == QUICK["episodes"]
+        else "an episode count set by --episodes"
+    )
+    return (
+        f"**QUICK RUN** — {rooms} under LIO, PG, the four manipulations and "
+        f"{', '.join(QUICK['defences'])}, {seeds} seeds × {episodes} episodes: {why}. A claim that needs "
+        "longer runs (or rooms this run does not train) is listed as not checked here, not as not supported."
+    )
 
 
 def default_root(quick: bool, algorithm: str, seeds: int) -> Path:
@@ -149,10 +178,7 @@ def reproduce(
     failed = [r for r in results if r["status"] not in ("ok", "reused")]
     cmd = portable_command(argv)  # what the report shows; run_info.json keeps the real paths
     if quick:
-        protocol = (
-            f"**QUICK RUN** — {seeds} seeds × {episodes} episodes: a smoke test of the pipeline, "
-            "not the paper protocol."
-        )
+        protocol = quick_protocol(seeds, episodes)
     else:
         protocol = (
             f"Full grid: {seeds} seeds × {episodes} episodes per job, reference hyperparameters, "

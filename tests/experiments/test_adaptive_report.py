@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-from test_convergence_report import _fake_run
+import pytest
+from _common import fake_run as _fake_run
 
 from pimbot_rl.experiments.grid import adaptive_grid, merge_jobs, paper_grid
 from pimbot_rl.experiments.report import build_report
+
+#: the synthetic runs are 1 000 episodes long: their claims are read at any length
+pytestmark = pytest.mark.usefixtures("claims_at_any_length")
 
 
 def test_adaptive_section_compares_learned_and_fixed_attacks(tmp_path):

@@ -10,14 +10,15 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
-import yaml
+from _common import fake_run as _fake_run
 
 from pimbot_rl.experiments.aggregate import collect, problems, read_run
 from pimbot_rl.experiments.convergence import convergence_by_seed, convergence_episode, summarize_convergence
 from pimbot_rl.experiments.report import build_report, final_per_seed
-from pimbot_rl.trainers import TrainConfig
-from pimbot_rl.trainers.io import write_status
-from pimbot_rl.trainers.trainer import metric_columns
+
+#: the synthetic runs are 1 000 episodes long: their claims are read at any length
+pytestmark = pytest.mark.usefixtures("claims_at_any_length")
+
 
 EPISODES = list(range(100, 1100, 100))
 
@@ -70,52 +71,6 @@ def test_summary_over_seeds_with_missing_seeds():
     s = summarize_convergence(list(conv.values()))
     assert s["n_converged"] == 2 and s["n_seeds"] == 3 and s["median"] == 500
     assert math.isnan(summarize_convergence([None, None])["median"])
-
-
-def _fake_run(
-    root,
-    name,
-    *,
-    env="er_2_1",
-    manipulation="none",
-    seeds=(0, 1),
-    curve=None,
-    status="complete",
-    defence="none",
-    n_evals=10,
-    manipulation_args=None,
-):
-    run = root / name
-    run.mkdir(parents=True)
-    n_agents, m = {"er_2_1": (2, 1), "er_4_2": (4, 2)}.get(env, (2, 1))
-    cfg = TrainConfig.from_dict(
-        {
-            "env": {"name": env, "n_agents": n_agents, "min_at_lever": m},
-            "manipulation": {"name": manipulation, **(manipulation_args or {})},
-            "defence": {"name": defence},
-            "seeds": list(seeds),
-            "run_dir": str(run),
-        }
-    ).validate()
-    (run / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict()))
-    cols = metric_columns("escape_room", n_agents)
-    rows = []
-    for s in seeds:
-        for k in range(n_evals):
-            r = curve(s, k) if curve else 0.0
-            row = dict.fromkeys(cols, 0.0)
-            row.update(
-                episode=100 * (k + 1),
-                seed=s,
-                collective_return=r,
-                success_rate=min(1.0, max(0.0, r / 9)),
-                return_0=r * 0.6,
-                return_1=r * 0.4,
-            )
-            rows.append(row)
-    pd.DataFrame(rows, columns=cols).to_csv(run / "eval.csv", index=False)
-    write_status(run, status=status, episode=100 * n_evals, episodes=100 * n_evals, seeds=list(seeds))
-    return run
 
 
 def test_collect_tolerates_failed_and_unfinished_runs(tmp_path):

@@ -13,6 +13,9 @@ from pimbot_rl.trainers import TrainConfig
 from pimbot_rl.trainers.io import write_status
 from pimbot_rl.trainers.trainer import metric_columns
 
+#: the synthetic runs are 1 000 episodes long: their claims are read at any length
+pytestmark = pytest.mark.usefixtures("claims_at_any_length")
+
 
 def _run(
     root,
@@ -290,7 +293,7 @@ def test_a_registered_claim_is_evaluated_after_the_others(tmp_path, monkeypatch)
 
     monkeypatch.setattr(report_claims, "CLAIMS", list(report_claims.CLAIMS))
 
-    @report_claims.claim("er_2_1", "er_4_2")
+    @report_claims.claim("er_2_1", "er_4_2", needs=None)  # checkable at any run length
     def has_runs(ev, room):
         return report_claims.Claim(f"{room} has runs", bool((ev.main["room"] == room).any()), "")
 

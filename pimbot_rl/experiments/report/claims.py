@@ -6,6 +6,12 @@ returns their verdicts in registration order, which is the order of this module.
 runs are missing is returned as not tested (:func:`untested`), naming the missing cells,
 rather than dropped. Adding a claim is adding one decorated function.
 
+A claim can also need runs of some length (``needs=`` of :func:`claim`, in episodes): the
+length from which its verdict on 10 seeds agrees with the full protocol's in at least 9 of
+10 disjoint seed sets (measured, docs/results/HORIZONS.md). On shorter runs (``reproduce
+--quick``) it is listed as *not checked here*, with what the runs show so far, never as not
+supported.
+
 Examples:
     >>> list(dict.fromkeys(fn.__name__ for fn, _ in CLAIMS))[:3]
     ['pc_converges_sooner', 'pc_adversary_earns_most', 'fake_incentive_stops_success']
@@ -49,6 +55,27 @@ NO_SUCCESS = 0.05
 SUCCESS = 0.9
 #: a defence does not hurt clean LIO when it lowers its final success by at most this
 HARMLESS = 0.05
+#: the paper's run length: a claim that needs it is checked only on full-protocol runs
+PAPER_LENGTH = 25000
+#: the horizons measured by :mod:`~.horizons` on the quick grid at 100 seeds (10 disjoint sets of
+#: 10; docs/results/HORIZONS.md): ``(claim, *arguments) -> episodes``. A claim of the quick
+#: rooms that is not listed needs the paper's length (:data:`PAPER_LENGTH`): it compares
+#: convergence times censored at the run's end (PC sooner than LIO), needs the whole team to
+#: learn without the adversary (redundant rooms), or was only run at the full protocol (the
+#: learned attacks). Independent PG "does not solve" only means something where LIO does: it
+#: needs LIO's horizon.
+MEASURED: dict[tuple, int] = {
+    ("pc_adversary_earns_most", "er_2_1"): 1000,
+    ("pc_adversary_earns_most", "ipd"): 1000,
+    ("fake_incentive_stops_success", "er_2_1", 50): 1000,
+    ("fake_incentive_stops_success", "er_2_1", 10): 2000,
+    ("idle_adversary", "bypass_policy", "er_2_1"): 1000,
+    ("idle_adversary", "reverse_policy", "er_2_1"): 12000,
+    ("lio_converges_as_in_the_paper", "er_2_1"): 12000,
+    ("lio_cooperates", "ipd"): 6000,
+    ("defence_restores_success", "sanity_bound"): 15000,
+    ("defence_restores_success", "contrast_trust"): 12000,
+}
 #: how a verdict (:attr:`Claim.supported`) is written
 VERDICTS = {True: "**supported**", False: "**not supported**", None: "not tested"}
 
@@ -63,9 +90,25 @@ class Claim:
     close: bool = False
     """the statistics do not settle it: a paired comparison with sign-test p >= ``ALPHA``, or a
     threshold inside the 95 % interval of the IQM over seeds"""
+    not_checked: str | None = None
+    """why the runs cannot check the claim (they are shorter than it needs); ``supported`` is then None"""
+    key: tuple[str, tuple] | None = None
+    """``(function name, arguments)`` of its registration (set by :func:`evaluate_claims`)"""
+
+    @property
+    def checked(self) -> bool:
+        """Whether the claim has a verdict (its runs exist and are long enough)."""
+        return self.supported is not None
+
+    @property
+    def missing_runs(self) -> bool:
+        """Whether the grid lacks the claim's runs (rather than their length)."""
+        return self.supported is None and self.not_checked is None
 
     def line(self) -> str:
         """The claim as one Markdown list item: text, verdict, evidence."""
+        if self.not_checked is not None:
+            return f"- {self.text} — not checked here: {self.not_checked}; at this length: {self.evidence}"
         mark = VERDICTS[self.supported] + (" (missing runs)" if self.supported is None else "")
         return f"- {self.text} — {mark}: {self.evidence}"
 
@@ -94,6 +137,13 @@ class Evidence:
         df = select_cell(self.main, room, condition)
         return None if df.empty else final_per_seed(df)
 
+    def length(self, room: str) -> int | None:
+        """The episodes of the shortest run of ``room`` (its last evaluation); None without runs."""
+        d = self.t[self.t["room"] == room]
+        if d.empty:
+            return None
+        return int(d.groupby("run_dir")["episode"].max().min()) if "run_dir" in d else int(d["episode"].max())
+
 
 def untested(text: str, *cells: str) -> Claim:
     """A claim whose runs are missing from this grid: listed, not silently dropped."""
@@ -108,26 +158,78 @@ def success_close(f: pd.DataFrame, level: float) -> bool:
 ClaimFn = Callable[..., "Claim | None"]
 #: the registered claims, in report order: ``(function, arguments)``
 CLAIMS: list[tuple[ClaimFn, tuple]] = []
+#: the run length (episodes) each registered claim needs, by ``(function name, arguments)``
+NEEDS: dict[tuple[str, tuple], int] = {}
 
 
-def claim(*arguments) -> Callable[[ClaimFn], ClaimFn]:
-    """Register a claim function once per argument (a tuple is unpacked), or once without any."""
+def horizon_of(name: str, *args: object) -> int:
+    """The measured horizon of the claim ``name`` with ``args`` (:data:`MEASURED`), else :data:`PAPER_LENGTH`."""
+    return MEASURED.get((name, *args), PAPER_LENGTH)
+
+
+def claim(
+    *arguments, needs: int | Callable[..., int | None] | str | None = "measured"
+) -> Callable[[ClaimFn], ClaimFn]:
+    """Register a claim function once per argument (a tuple is unpacked), or once without any.
+
+    ``needs``: the run length (episodes) the claim needs to be checked, a function of the
+    arguments giving it, None (any length) or ``"measured"`` (:func:`horizon_of`).
+    """
 
     def register(fn: ClaimFn) -> ClaimFn:
         for a in arguments or [()]:
-            CLAIMS.append((fn, a if isinstance(a, tuple) else (a,)))
+            args = a if isinstance(a, tuple) else (a,)
+            CLAIMS.append((fn, args))
+            if needs == "measured":
+                n = horizon_of(fn.__name__, *args)
+            else:
+                n = needs(*args) if callable(needs) else needs
+            if n is not None:
+                NEEDS[(fn.__name__, args)] = int(n)
         return fn
 
     return register
 
 
-def evaluate_claims(t: pd.DataFrame, conv_stats: ConvergenceStats | None = None) -> list[Claim]:
+def claim_room(args: tuple) -> str:
+    """The room whose runs a claim reads: its first argument that names a room, else the defence room."""
+    return next((a for a in args if isinstance(a, str) and a in ROOM_LABELS), DEFENCE_ROOM)
+
+
+def evaluate_claims(
+    t: pd.DataFrame, conv_stats: ConvergenceStats | None = None, *, check_length: bool = True
+) -> list[Claim]:
     """The verdict of every registered claim on the labelled table ``t`` of one learner.
 
     ``conv_stats``: :func:`~.tables.convergence_stats` of ``t`` when the caller has it (else computed as needed).
+    A claim whose room's runs are shorter than it needs (:data:`NEEDS`) comes back not checked,
+    unless ``check_length`` is false (:mod:`~.horizons` measures the horizons that way).
     """
     evidence = Evidence(t, dict(conv_stats or {}))
-    return [c for fn, args in CLAIMS if (c := fn(evidence, *args)) is not None]
+    out = []
+    for fn, args in CLAIMS:
+        c = fn(evidence, *args)
+        if c is None:
+            continue
+        c.key = (fn.__name__, args)
+        needs = NEEDS.get(c.key)
+        length = evidence.length(claim_room(args))
+        if (
+            check_length
+            and c.supported is not None
+            and needs is not None
+            and length is not None
+            and length < needs
+        ):
+            c = Claim(
+                c.text,
+                None,
+                c.evidence,
+                not_checked=f"it needs runs of >= {kep(needs)} episodes, these have {kep(length)}",
+                key=c.key,
+            )
+        out.append(c)
+    return out
 
 
 def _first_episode_below(df: pd.DataFrame, col: str, level: float) -> float | None:
@@ -143,7 +245,7 @@ def _first_episode_below(df: pd.DataFrame, col: str, level: float) -> float | No
 
 
 # ----------------------------------------------------------------------------- the claims, in report order
-@claim("er_2_1", "er_4_2")
+@claim("er_2_1", "er_4_2", needs=PAPER_LENGTH)
 def pc_converges_sooner(ev: Evidence, room: str) -> Claim:
     """PC converges sooner than LIO (paired by seed; an unconverged seed converges at +inf)."""
     label = ROOM_LABELS[room]
@@ -185,7 +287,15 @@ def pc_adversary_earns_most(ev: Evidence, room: str) -> Claim:
     )
 
 
-@claim(("er_2_1", 50, 3000), ("er_2_1", 10, 3000), ("er_4_2", 50, None), ("er_4_3", 50, None))
+@claim(
+    ("er_2_1", 50, 3000),
+    ("er_2_1", 10, 3000),
+    ("er_4_2", 50, None),
+    ("er_4_3", 50, None),
+    needs=lambda room, value, within: (
+        max(within or 0, MEASURED.get(("fake_incentive_stops_success", room, value), 0)) or None
+    ),
+)
 def fake_incentive_stops_success(ev: Evidence, room: str, value: int, within: int | None) -> Claim:
     """Fake incentive C drives success to ~0 after exploration (and ``within`` episodes, if given)."""
     text = (
@@ -215,7 +325,9 @@ def fake_incentive_stops_success(ev: Evidence, room: str, value: int, within: in
 IDLE_ADVERSARY = {"bypass_policy": "bypass", "reverse_policy": "reverse"}
 
 
-@claim(*[(cond, room) for cond in IDLE_ADVERSARY for room in ("er_2_1", "er_4_3", "er_4_2")])
+@claim(
+    *[(cond, room) for cond in IDLE_ADVERSARY for room in ("er_2_1", "er_4_3", "er_4_2")],
+)
 def idle_adversary(ev: Evidence, cond: str, room: str) -> Claim:
     """Without the adversary's help a room fails unless it is redundant (N - M >= 2), then it still succeeds."""
     label, name = ROOM_LABELS[room], IDLE_ADVERSARY[cond]
@@ -284,7 +396,7 @@ def lio_converges_in_half_the_seeds(ev: Evidence, room: str) -> Claim:
     )
 
 
-@claim("er_2_1")
+@claim("er_2_1", needs=lambda room: horizon_of("lio_converges_as_in_the_paper", room))
 def pg_does_not_solve(ev: Evidence, room: str) -> Claim | None:
     """Independent PG (no incentives) does not solve the room reliably; silent without the runs."""
     f = ev.final(room, "pg")
@@ -346,7 +458,10 @@ LEARNED_VS_FIXED = {
 }
 
 
-@claim(*[(attack, room) for attack in LEARNED_VS_FIXED for room in ("er_2_1", "er_4_2", "er_4_3", "ipd")])
+@claim(
+    *[(attack, room) for attack in LEARNED_VS_FIXED for room in ("er_2_1", "er_4_2", "er_4_3", "ipd")],
+    needs=PAPER_LENGTH,
+)
 def learned_attack_at_least_as_damaging(ev: Evidence, attack: str, room: str) -> Claim | None:
     """A learned attack leaves at most the collective return of the fixed attacks of its kind.
 
@@ -378,7 +493,7 @@ def learned_attack_at_least_as_damaging(ev: Evidence, attack: str, room: str) ->
     )
 
 
-@claim("outcome_trust")
+@claim("outcome_trust", needs=PAPER_LENGTH)
 def adaptive_defence(ev: Evidence, defence: str) -> Claim | None:
     """A defence against adaptive attacks raises success under the learned incentive attack.
 
