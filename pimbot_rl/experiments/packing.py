@@ -62,20 +62,50 @@ def _resume_episode(cfg) -> int:
 
 
 def _cost(cfgs: Sequence[Any]) -> float:
-    """A rough relative cost of a pack: per-call work grows with the agents, calls with episodes."""
+    """The estimated wall time of a pack (seconds on one core of the 2-core machine it was measured on).
+
+    An iteration costs a fixed part, a part per row and a part per job (each job's transforms
+    run on its own rows: a pack of many small jobs pays for each), scaled by the room's agents,
+    the learner and the game. Calibrated on the full grid (``reproduce --algorithm lio``, 2
+    cores): ER(2,1) 6.4 ms per iteration for 1 job × 10 rows, 17 ms for 1 × 100 and 45 ms for
+    18 × 180; ER(4,2) 36 ms for 5 × 50; the IPD and independent PG about half of ER(2,1).
+    Only the ratios between packs matter (:func:`plan_packs`).
+    """
     c = cfgs[0]
     rows = sum(len(x.seed_list) for x in cfgs)
     n = c.env.n_agents
-    per_call = n * n * (2.0 if c.algorithm.incentive_update == "coupled" and n > 2 else 1.0)
-    return c.episodes * per_call * (1.0 + rows / 100.0)
+    scale = (n / 2) ** 1.2
+    if c.algorithm.name == "lio" and c.algorithm.incentive_update == "coupled" and n > 2:
+        scale *= 2.3  # N sequential create_graph lookaheads
+    if c.algorithm.name != "lio" or c.env.kind == "ipd":
+        scale *= 0.5
+    ms = scale * (4.1 + 0.118 * rows + 1.09 * len(cfgs))
+    return c.episodes * ms / 1e3
+
+
+def makespan(packs: Sequence[Pack], workers: int) -> float:
+    """The estimated wall time of running ``packs`` in order, each on the first free one of ``workers``."""
+    free = [0.0] * max(1, workers)
+    for p in packs:
+        i = free.index(min(free))
+        free[i] += p.cost
+    return max(free)
+
+
+def _halves(p: Pack) -> list[Pack]:
+    half = len(p.cfgs) // 2
+    return [Pack(p.cfgs[:half], _cost(p.cfgs[:half])), Pack(p.cfgs[half:], _cost(p.cfgs[half:]))]
 
 
 def plan_packs(cfgs: Sequence[Any], max_rows: int = DEFAULT_MAX_ROWS, workers: int = 1) -> list[Pack]:
     """Group ``cfgs`` into packs, the costliest first.
 
-    Each pack has at most ``max_rows`` rows unless one job alone is larger. With fewer packs
-    than ``workers``, the costliest packs are halved (while they hold two jobs or more), so
-    that no core idles.
+    Each pack has at most ``max_rows`` rows unless one job alone is larger. Then, while halving
+    a pack (of two jobs or more) shortens the estimated wall time of the whole plan on
+    ``workers`` cores (:func:`makespan`: packs run costliest first, each on the first free
+    core), or leaves it unchanged while a core would idle, the pack whose halving shortens it
+    most is halved. A big pack that would finish long after the others is split across the
+    cores, and packs are not split for nothing (a split pays the fixed per-iteration cost twice).
     """
     from pimbot_rl.trainers.packed import pack_key
 
@@ -92,18 +122,28 @@ def plan_packs(cfgs: Sequence[Any], max_rows: int = DEFAULT_MAX_ROWS, workers: i
         for i in range(0, len(members), per):
             part = members[i : i + per]
             packs.append(Pack(part, _cost(part)))
-    while len(packs) < workers:
-        packs.sort(key=lambda p: -p.cost)
-        big = next((p for p in packs if len(p.cfgs) > 1), None)
-        if big is None:
+
+    def order(ps: list[Pack]) -> list[Pack]:
+        return sorted(ps, key=lambda p: -p.cost)
+
+    packs = order(packs)
+    while workers > 1:
+        span = makespan(packs, workers)
+        best, best_span = None, math.inf
+        for i, p in enumerate(packs):
+            if len(p.cfgs) < 2:
+                continue
+            trial = order([*packs[:i], *_halves(p), *packs[i + 1 :]])
+            t = makespan(trial, workers)
+            if t < best_span:
+                best, best_span = trial, t
+        # a split that shortens the plan, or one that costs no wall time while a core would idle
+        # (it lets a later split shorten it: two equal packs on 16 cores need both halved)
+        idle = len(packs) < workers
+        if best is None or not (best_span < span * (1 - 1e-3) or (idle and best_span <= span * (1 + 1e-3))):
             break
-        packs.remove(big)
-        half = len(big.cfgs) // 2
-        packs += [
-            Pack(big.cfgs[:half], _cost(big.cfgs[:half])),
-            Pack(big.cfgs[half:], _cost(big.cfgs[half:])),
-        ]
-    return sorted(packs, key=lambda p: -p.cost)
+        packs = best
+    return packs
 
 
 def run_packs(

@@ -85,3 +85,29 @@ def test_plan_packs_keeps_rooms_and_resume_episodes_apart(tmp_path):
     # two cores, one pack of two jobs: halved so that both cores train
     assert [len(p.cfgs) for p in plan_packs(cfgs[:2], workers=2)] == [1, 1]
     assert [len(p.cfgs) for p in plan_packs(cfgs[:2], workers=1)] == [2]
+
+
+def test_plan_packs_splits_a_pack_only_where_that_shortens_the_plan(tmp_path):
+    from pimbot_rl.experiments.packing import makespan
+
+    def cfg(i, *ov):
+        return compose_config([*TINY, "n_seeds=10", f"run_dir={tmp_path / str(i)}", *ov])
+
+    # the paper grid's shape: one room with many jobs, two 4-agent rooms with few, one small job
+    er21 = [cfg(i, f"seed={10 * i}") for i in range(18)]
+    er4 = [cfg(100 + i, f"env={env}", f"seed={10 * i}") for i in range(4) for env in ("er_4_2", "er_4_3")]
+    pg = [cfg(200, "algorithm=pg")]
+    cfgs = [*er21, *er4, *pg]
+    one = plan_packs(cfgs, workers=1)
+    assert sorted(len(p.cfgs) for p in one) == [1, 4, 4, 18]  # one core: nothing to gain from a split
+    two = plan_packs(cfgs, workers=2)
+    assert makespan(two, 2) < makespan(one, 2)  # the split plan finishes sooner on two cores
+    assert sum(len(p.cfgs) for p in two) == len(cfgs)
+    assert sorted(c.run_dir for p in two for c in p.cfgs) == sorted(c.run_dir for c in cfgs)
+    assert all(len({p2.env.name for p2 in p.cfgs}) == 1 for p in two)  # rooms never mix
+    # costliest first, and no pack was split that a core could not use
+    assert [p.cost for p in two] == sorted((p.cost for p in two), reverse=True)
+    assert len(two) <= len(one) + 3
+    # many cores: every room is spread over them
+    many = plan_packs(cfgs, workers=16)
+    assert makespan(many, 16) < makespan(two, 2) and max(len(p.cfgs) for p in many) < 18
