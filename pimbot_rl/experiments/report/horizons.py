@@ -129,6 +129,28 @@ def horizon_table(
     return lines
 
 
+#: the heading and method of docs/results/HORIZONS.md
+HEADER = [
+    "# How long a run each claim needs",
+    "",
+    "`pimbot-rl reproduce --quick` (`make run`) trains the paper's ER(2,1) and IPD cells at 10 seeds but "
+    "fewer episodes than the paper's 25 000, to fit about 5 minutes on 2 cores. A claim is checked there only "
+    "if its verdict is already the long-run one at that length in at least 9 of 10 repeated runs; the others "
+    "read *not checked here*. This table is that measurement: the quick grid trained once at 100 seeds, cut "
+    "into 10 disjoint sets of 10 seeds (each one a quick run: a seed's run does not depend on the other seeds "
+    "of its batch) and read at shorter lengths (a run of L episodes is the first L episodes of a longer one). "
+    "*horizon*: the shortest length from which every longer one measured gives the verdict of the longest in "
+    ">= 9/10 sets; *report needs*: the length the report requires "
+    "(`pimbot_rl/experiments/report/claims.py::MEASURED`; claims it does not list need the paper's 25 000: "
+    "censored convergence comparisons, and PG, which fails at any length but means something only where LIO "
+    "succeeds, needs LIO's horizon).",
+    "",
+    "Regenerate: `pimbot-rl reproduce --quick --seeds 100 --out OUT` (the report of that grid is not needed), "
+    "then `python -m pimbot_rl.experiments.report.horizons --out OUT --write docs/results/HORIZONS.md`.",
+    "",
+]
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """``python -m pimbot_rl.experiments.report.horizons --out ROOT [--write FILE]``."""
     p = argparse.ArgumentParser(prog="python -m pimbot_rl.experiments.report.horizons", description=__doc__)
@@ -140,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--write", default=None, help="write the table (Markdown) here")
     args = p.parse_args(argv)
     lines = horizon_table(args.out, args.learner, set_size=args.set_size)
-    text = "\n".join(lines) + "\n"
+    text = "\n".join([*HEADER, *lines]) + "\n"
     if args.write:
         Path(args.write).write_text(text)
     print(text)
