@@ -7,9 +7,12 @@ each parameter's other dims. Its state (``step``, ``exp_avg``, ``exp_avg_sq`` pe
 ``state_dict`` layout are those of :class:`torch.optim.Adam`, so a job's rows of it are a
 checkpoint the job can resume alone.
 
-It is plain Adam (no weight decay, no AMSGrad). With every row at the same rate it agrees
-with ``torch.optim.Adam`` to float rounding (one or two ulps: torch's fused kernel orders the
-same operations differently), the standard to which rows of different batch sizes agree.
+It is plain Adam (no weight decay, no AMSGrad), written in the arithmetic of torch's fused CPU
+kernel (``exp_avg.lerp_``, one fused multiply-add for ``exp_avg_sq``, a correctly rounded √,
+the step size and the bias corrections in double precision, then rounded): row ``r`` of a parameter steps as
+``torch.optim.Adam(..., lr=lr[r], fused=True)`` steps it, bit for bit in the kernel's vectorised
+body (tested on this CPU); the few elements past its last full vector, and other kernels, may
+differ in the last ulp, the standard to which rows of different batch sizes agree.
 
 Examples:
     >>> import torch
@@ -63,7 +66,8 @@ class RowAdam(torch.optim.Optimizer):
                 f"every parameter must have the same leading row dim, got sizes {sorted(map(str, rows))}"
             )
         (n_rows,) = rows
-        lr_t = torch.as_tensor(lr, dtype=params[0].dtype, device=params[0].device).detach().clone()
+        # (float64: a row's step size is lr / (1 - β₁ᵗ) in double, as torch's kernels compute it)
+        lr_t = torch.as_tensor(lr, dtype=torch.float64, device=params[0].device).detach().clone()
         if lr_t.dim() == 0:
             lr_t = lr_t.expand(n_rows).clone()
         if lr_t.shape != (n_rows,):
@@ -100,10 +104,14 @@ class RowAdam(torch.optim.Optimizer):
                 t = float(state["step"])
                 m, v = state["exp_avg"], state["exp_avg_sq"]
                 m.lerp_(g, 1 - b1)
-                v.mul_(b2).addcmul_(g, g, value=1 - b2)
-                denom = (v.sqrt() / math.sqrt(1 - b2**t)).add_(eps)
-                step_size = (lr / (1 - b1**t)).view(-1, *([1] * (p.dim() - 1)))
-                p.addcdiv_(m * step_size.neg(), denom)
+                # v·β₂ + ((1-β₂)·g)·g as one multiply-add, the kernel's order
+                torch.addcmul(v.mul_(b2), g * (1 - b2), g, out=v)
+                # a tensor divisor: torch multiplies by the reciprocal of a scalar one, the kernel divides
+                bc2_sqrt = torch.full((1,), math.sqrt(1 - b2**t), dtype=p.dtype, device=p.device)
+                # √v correctly rounded, as the kernel's vector sqrt (torch.sqrt may be off by an ulp)
+                denom = (v.double().sqrt_().to(p.dtype) / bc2_sqrt).add_(eps)
+                neg_step = (-(lr / (1 - b1**t))).to(p.dtype).view(-1, *([1] * (p.dim() - 1)))
+                p.add_((neg_step * m) / denom)
         return None
 
     def load_state_dict(self, state_dict) -> None:  # type: ignore[override]
