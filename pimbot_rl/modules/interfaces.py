@@ -96,7 +96,8 @@ class FunctionalIncentive(Protocol):
     """
 
     n_agents: int
-    r_max: float
+    r_max: float | torch.Tensor
+    """incentives lie in ``[0, r_max]`` (a tensor: one per row of the parameter batch dims)"""
 
     @property
     def param_shape(self) -> tuple[int, ...]:

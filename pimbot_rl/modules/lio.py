@@ -24,6 +24,7 @@ from torchrl.modules import ProbabilisticActor
 
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
+from pimbot_rl.modules import rows as R
 from pimbot_rl.modules.mlp import (
     AgentMLP,
     PreparedMLP,
@@ -67,7 +68,8 @@ class PolicyNet(_AgentNet):
         n_agents: N.
         hidden: hidden sizes (LIO: ``(64, 32)`` for Escape Room, ``(16, 8)`` for IPD).
         param_shape: parameter batch dims, ``(n_seeds,)`` for vectorised seeds.
-        epsilon: initial ε of the mixture (a buffer; trainers update it every iteration).
+        epsilon: initial ε of the mixture (a buffer; trainers update it every iteration with
+            :meth:`set_epsilon`): a number, or a tensor of shape ``param_shape``, one ε per row.
         generators: one generator per seed for the initialisation.
         activation: hidden-layer activation (ReLU, as LIO), used by every forward.
 
@@ -93,14 +95,48 @@ class PolicyNet(_AgentNet):
     ) -> None:
         super().__init__()
         check_size("n_actions", n_actions)
-        if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
-            raise ValueError(f"epsilon must be a number in [0, 1], got {epsilon!r}")
         self.mlp = AgentMLP(
             obs_dim, hidden, n_actions, n_agents, param_shape, generators=generators, activation=activation
         )
         self.n_actions = int(n_actions)
         self.n_agents = int(n_agents)
-        self.register_buffer("epsilon", torch.tensor(float(epsilon)))
+        self.register_buffer("epsilon", self._epsilon_buffer(epsilon))
+
+    def _epsilon_buffer(self, epsilon: float | torch.Tensor) -> torch.Tensor:
+        """The ``epsilon`` buffer of a validated ε: 0-dim for a number, ``param_shape`` per row."""
+        if isinstance(epsilon, torch.Tensor):
+            return R.check_rows("epsilon", epsilon, self.param_shape, high=1.0).to(torch.float32)
+        if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be a number in [0, 1], got {epsilon!r}")
+        return torch.tensor(float(epsilon))
+
+    @torch.no_grad()
+    def set_epsilon(self, epsilon: float | torch.Tensor) -> None:
+        """Set the mixture's ε: a number for every row, or a tensor of shape ``param_shape``.
+
+        A number fills the 0-dim buffer in place, as trainers always did; a per-row tensor
+        (a packed trainer whose jobs' ε schedules differ) replaces it by one ε per row.
+
+        Examples:
+            >>> import torch
+            >>> net = PolicyNet(7, 3, 2, param_shape=(2,))
+            >>> net.set_epsilon(torch.tensor([0.0, 1.0]))
+            >>> bool(torch.allclose(net(torch.zeros(2, 2, 7))[1], torch.full((2, 3), 1 / 3)))
+            True
+        """
+        if not isinstance(epsilon, torch.Tensor) and self.epsilon.dim() == 0:
+            self.epsilon.fill_(epsilon)
+            return
+        self.epsilon = self._epsilon_buffer(epsilon).to(self.epsilon.device)
+
+    def _mixture(self, logits: torch.Tensor, eps, n_param_dims: int) -> torch.Tensor:
+        """:func:`mixture_probs` of ``logits`` (``n_param_dims`` leading dims) with ε = ``eps``.
+
+        A per-row ε (a tensor of shape ``param_shape``) meets each row's logits in their dtype.
+        """
+        if isinstance(eps, torch.Tensor) and eps.dim() > 0:
+            eps = R.row_view(eps, logits.dim(), n_param_dims - len(self.param_shape), like=logits)
+        return mixture_probs(logits, eps)
 
     def functional(
         self,
@@ -113,13 +149,13 @@ class PolicyNet(_AgentNet):
         weights, biases = self.mlp.split(params)
         n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
         logits = agent_mlp(obs, weights, biases, n_param_dims, self.mlp.activation)
-        return mixture_probs(logits, self.epsilon if epsilon is None else epsilon)
+        return self._mixture(logits, self.epsilon if epsilon is None else epsilon, n_param_dims)
 
     def functional_log_probs(
         self,
         params: Sequence[torch.Tensor],
         obs: torch.Tensor,
-        epsilon: float | None = None,
+        epsilon: float | torch.Tensor | None = None,
         n_param_dims: int | None = None,
     ) -> torch.Tensor:
         """``log π_ε`` under ``params``: with ε = 0 the stable ``log_softmax`` of the logits.
@@ -142,12 +178,13 @@ class PolicyNet(_AgentNet):
         params: Sequence[torch.Tensor],
         obs: torch.Tensor,
         action: torch.Tensor,
-        epsilon: float | None = None,
+        epsilon: float | torch.Tensor | None = None,
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-sample gradient factors of ``log π_ε(action | obs)`` with respect to ``params``.
 
-        ``epsilon`` is the ε of the mixture (default: the module's current ε; ``0.0`` gives the
-        plain softmax, as the reference's outer incentive loss uses).
+        ``epsilon`` is the ε of the mixture (default: the module's current ε, one per row if
+        the buffer holds one per row; ``0.0`` gives the plain softmax, as the reference's outer
+        incentive loss uses).
 
         For every layer ``l`` the gradient of one sample's log-probability with respect to
         ``W_l`` is the outer product ``a_l ⊗ δ_l`` (input activation, back-propagated error)
@@ -169,14 +206,23 @@ class PolicyNet(_AgentNet):
         h = block_forward(h, block_w, block_b, self.mlp.activation, trace)  # the one MLP forward
         acts, zs = [a for a, _ in trace], [z for _, z in trace]
         last = len(weights) - 1
-        eps = float(self.epsilon if epsilon is None else epsilon)
+        eps = self.epsilon if epsilon is None else epsilon
         soft = torch.softmax(h, dim=-1)
         a = action.movedim(-1, p).reshape(-1, rows, 1)
         s_a = torch.gather(soft, -1, a)
-        p_a = (1.0 - eps) * s_a + eps / self.n_actions
         # d log p_a / d logits = (1-ε)·s_a·(onehot(a) - s) / p_a
         # (with ε = 0 the factor is exactly 1, also where s_a underflows to 0)
-        factor = 1.0 if eps == 0 else (1.0 - eps) * s_a / p_a
+        if isinstance(eps, torch.Tensor) and eps.dim() > 0:
+            # one ε per row: per (row, agent) block, the float arithmetic of one ε (in double, then rounded)
+            e = eps.to(device=s_a.device, dtype=torch.float64).reshape(-1).repeat_interleave(self.n_agents)
+            e = e.view(-1, 1, 1)
+            keep, floor = (1.0 - e).to(s_a.dtype), (e / self.n_actions).to(s_a.dtype)
+            p_a = keep * s_a + floor
+            factor = torch.where(e == 0, 1.0, keep * s_a / p_a)
+        else:
+            eps = float(eps)
+            p_a = (1.0 - eps) * s_a + eps / self.n_actions
+            factor = 1.0 if eps == 0 else (1.0 - eps) * s_a / p_a
         delta = (torch.zeros_like(soft).scatter_(-1, a, 1.0) - soft) * factor
         feats: list[tuple[torch.Tensor, torch.Tensor]] = []
         for l in range(last, -1, -1):
@@ -189,13 +235,26 @@ class PolicyNet(_AgentNet):
                 delta = torch.bmm(delta, block_w[l].transpose(-1, -2)) * grad_act
         return feats[::-1]
 
-    def prepared(self, params: Sequence[torch.Tensor] | None = None, epsilon: float = 0.0):
+    def prepared(self, params: Sequence[torch.Tensor] | None = None, epsilon: float | torch.Tensor = 0.0):
         """A fast no-grad ``obs -> probs`` callable for repeated evaluation (rollouts).
 
         With ``params=None`` it reads the module's own parameters through views, so it stays
-        valid across in-place updates of them.
+        valid across in-place updates of them. ``epsilon``: a number, or one ε per row (a
+        tensor of shape ``param_shape``).
         """
         mlp = _prepared(self, params)
+        if isinstance(epsilon, torch.Tensor) and epsilon.dim() > 0:
+            # per row, the arithmetic of a float ε: 1 - ε and ε/|A| in double, then rounded
+            e = epsilon.to(torch.float64)
+            dtype = mlp.weights[0].dtype
+            keep_rows, floor_rows = (1.0 - e).to(dtype), (e / self.n_actions).to(dtype)
+
+            def probs_rows(obs: torch.Tensor) -> torch.Tensor:
+                out = torch.softmax(mlp(obs), dim=-1)
+                keep, floor = (R.row_view(v, out.dim(), like=out) for v in (keep_rows, floor_rows))
+                return out.mul_(keep).add_(floor)
+
+            return probs_rows
         keep, floor = 1.0 - float(epsilon), float(epsilon) / self.n_actions
 
         def probs(obs: torch.Tensor) -> torch.Tensor:
@@ -205,7 +264,7 @@ class PolicyNet(_AgentNet):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Action probabilities ``π_ε`` ``[*P, *B, N, |A|]`` under the module's own parameters."""
-        return mixture_probs(self.mlp(obs), self.epsilon)
+        return self._mixture(self.mlp(obs), self.epsilon, self.mlp.n_param_dims)
 
 
 _ONEHOT_INDEX: dict[tuple, torch.Tensor] = {}
@@ -265,7 +324,8 @@ class IncentiveNet(_AgentNet):
         n_actions: |A| (the other agents' actions are one-hot encoded).
         n_agents: N.
         hidden: hidden sizes (LIO: ``(64, 16)`` for Escape Room, ``(16, 8)`` for IPD).
-        r_max: incentives lie in ``[0, r_max]`` (LIO: 2 in Escape Room, 3 in IPD).
+        r_max: incentives lie in ``[0, r_max]`` (LIO: 2 in Escape Room, 3 in IPD): a number, or
+            a tensor of shape ``param_shape``, one ``r_max`` per row (a packed sweep over it).
         param_shape: parameter batch dims, ``(n_seeds,)`` for vectorised seeds.
         generators: one generator per seed for the initialisation.
         activation: hidden-layer activation (ReLU, as LIO), used by every forward.
@@ -284,14 +344,16 @@ class IncentiveNet(_AgentNet):
         n_actions: int,
         n_agents: int,
         hidden: Sequence[int] = (64, 16),
-        r_max: float = 2.0,
+        r_max: float | torch.Tensor = 2.0,
         param_shape: Sequence[int] = (),
         generators: Sequence[torch.Generator] | None = None,
         *,
         activation=torch.relu,
     ) -> None:
         super().__init__()
-        if (
+        if isinstance(r_max, torch.Tensor):
+            r_max = R.check_rows("r_max", r_max, tuple(param_shape), low_open=True)
+        elif (
             isinstance(r_max, bool)
             or not isinstance(r_max, (int, float))
             or not math.isfinite(r_max)
@@ -313,8 +375,23 @@ class IncentiveNet(_AgentNet):
         )
         self.n_actions = int(n_actions)
         self.n_agents = int(n_agents)
-        self.r_max = float(r_max)
+        # one per row: a float64 buffer (it follows .to(device)); else the float, as always
+        rows = isinstance(r_max, torch.Tensor)
+        self._r_max = None if rows else float(r_max)
+        self.register_buffer("_r_max_rows", r_max if rows else None, persistent=False)
         self.register_buffer("_offdiag", (~torch.eye(n_agents, dtype=torch.bool)).float(), persistent=False)
+
+    @property
+    def r_max(self) -> float | torch.Tensor:
+        """Incentives lie in ``[0, r_max]``: a float, or a ``float64`` tensor of one per row."""
+        return self._r_max if self._r_max is not None else self._r_max_rows
+
+    def _scale(self, out: torch.Tensor, n_param_dims: int) -> torch.Tensor:
+        """``r_max`` times the off-diagonal mask, in ``out``'s dtype, to multiply the sigmoid ``out`` by."""
+        if isinstance(self.r_max, torch.Tensor):  # per row: (r_max · 1) in double, then rounded
+            r = R.row_view(self.r_max, out.dim(), n_param_dims - len(self.param_shape))
+            return (r * self._offdiag).to(out.dtype)
+        return (self.r_max * self._offdiag).to(out.dtype)
 
     def functional(
         self,
@@ -328,13 +405,27 @@ class IncentiveNet(_AgentNet):
         x = torch.cat([obs, others_actions_onehot(action, self.n_actions, obs.dtype)], dim=-1)
         n_param_dims = self.mlp.n_param_dims if n_param_dims is None else n_param_dims
         out = agent_mlp(x, weights, biases, n_param_dims, self.mlp.activation)
-        return torch.sigmoid(out) * (self.r_max * self._offdiag).to(out.dtype)
+        return torch.sigmoid(out) * self._scale(out, n_param_dims)
 
     def prepared(self, params: Sequence[torch.Tensor] | None = None):
         """A fast no-grad ``(obs, action) -> incentive`` callable for rollouts."""
         mlp = _prepared(self, params)
-        scale = self.r_max * self._offdiag
         n_actions = self.n_actions
+        if isinstance(self.r_max, torch.Tensor):
+            if params is not None and tuple(mlp.param_shape) != tuple(self.param_shape):
+                raise ValueError(
+                    f"an incentive network with one r_max per row needs all its rows {list(self.param_shape)}, "
+                    f"got parameters of rows {list(mlp.param_shape)}"
+                )
+            p = len(self.param_shape)
+
+            def incentive_rows(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+                x = torch.cat([obs, others_actions_onehot(action, n_actions, obs.dtype)], dim=-1)
+                out = mlp(x)
+                return torch.sigmoid_(out).mul_(self._scale(out, p))
+
+            return incentive_rows
+        scale = self.r_max * self._offdiag
 
         def incentive(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
             x = torch.cat([obs, others_actions_onehot(action, n_actions, obs.dtype)], dim=-1)
@@ -456,7 +547,8 @@ class LIOActor(TensorDictModuleBase):
     def forward(self, tensordict):
         """Act on ``tensordict``'s observation; writes the :attr:`out_keys` in place and returns it."""
         obs = tensordict.get(keys.OBSERVATION)
-        probs_fn = self.policy.prepared(None, float(self.policy.epsilon))
+        eps = self.policy.epsilon
+        probs_fn = self.policy.prepared(None, eps if eps.dim() > 0 else float(eps))
         give = self.incentive.prepared() if self.incentive is not None else None
         step = self.act(obs, lambda o: self._sample(probs_fn(o)), give)
         tensordict.set(keys.ACTION, step.action)
