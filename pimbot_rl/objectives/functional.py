@@ -11,6 +11,8 @@ from collections.abc import Sequence
 
 import torch
 
+from pimbot_rl.modules import rows as R
+
 
 def valid_mask(done: torch.Tensor) -> torch.Tensor:
     """``[*B, T, 1]`` done flags -> ``[*B, T]`` bool: the steps of the first episode.
@@ -101,15 +103,32 @@ def n_episodes(shape: Sequence[int], n_param_dims: int, n_trailing: int = 0) -> 
 
 
 def sgd_step(
-    params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor], lr: float, scale: float = 1.0
+    params: Sequence[torch.Tensor],
+    grads: Sequence[torch.Tensor],
+    lr: R.RowValue,
+    scale: float = 1.0,
+    lead: int = 0,
 ) -> list[torch.Tensor]:
-    """``θ + lr · scale · g`` for every tensor (gradient *ascent* on an objective)."""
+    """``θ + lr · scale · g`` for every tensor (gradient *ascent* on an objective).
+
+    ``lr`` is a float, or one step size per row (a tensor of the parameter batch shape, whose
+    dims start at dim ``lead`` of every tensor, :mod:`pimbot_rl.modules.rows`).
+    """
+    if R.is_rows(lr):
+        return [p + R.scale_rows(lr * scale, g, lead) for p, g in zip(params, grads)]
     return [p + (lr * scale) * g for p, g in zip(params, grads)]
 
 
-def check_coefficients(**values) -> None:
-    """Validate loss hyperparameters: finite real numbers, ``gamma`` in [0, 1], the rest >= 0."""
+def check_coefficients(param_shape: Sequence[int] | None = None, **values) -> None:
+    """Validate loss hyperparameters: finite real numbers, ``gamma`` in [0, 1], the rest >= 0.
+
+    With ``param_shape`` (the parameter batch dims), every coefficient but ``gamma`` may also
+    be a tensor of that shape, one value per row (:func:`~pimbot_rl.modules.rows.check_rows`).
+    """
     for name, v in values.items():
+        if isinstance(v, torch.Tensor) and param_shape is not None and name != "gamma":
+            R.check_rows(name, v, param_shape)
+            continue
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ValueError(f"{name} must be a finite number, got {v!r}")
         if name == "gamma":

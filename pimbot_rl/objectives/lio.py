@@ -33,6 +33,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from pimbot_rl import keys
+from pimbot_rl.modules import rows as R
 from pimbot_rl.modules.interfaces import (
     FirstOrderPolicy,
     FunctionalIncentive,
@@ -80,6 +81,11 @@ class LIOLoss(PGLoss):
         lookahead_lr: β, the step size of the inner policy-gradient step (LIO's ``lr_actor``).
         gamma, entropy_coeff: as :class:`~pimbot_rl.objectives.PGLoss` (0.99, 0.01).
         cost_coeff: weight of the L1 cost of giving (0 disables it, as in IPD).
+
+            ``lookahead_lr``, ``entropy_coeff`` and ``cost_coeff`` are numbers, or one value
+            per row: tensors of the networks' ``param_shape`` (a packed sweep over them,
+            :mod:`pimbot_rl.modules.rows`), which multiply each row's terms before any sum
+            over rows; a row whose ``cost_coeff`` is 0 then adds exactly 0.
         act_transforms: act-time manipulations; their effect on the incentive is replayed on
             the recomputed incentives, so the constants they write carry no gradient.
         learn_transforms: learn-time manipulations and defences applied to what the agents
@@ -157,10 +163,10 @@ class LIOLoss(PGLoss):
         actor_network: torch.nn.Module,
         incentive_network: torch.nn.Module,
         *,
-        lookahead_lr: float,
+        lookahead_lr: R.RowValue,
         gamma: float = 0.99,
-        entropy_coeff: float = 0.01,
-        cost_coeff: float = 1.0,
+        entropy_coeff: R.RowValue = 0.01,
+        cost_coeff: R.RowValue = 1.0,
         act_transforms: Sequence[Transform] = (),
         learn_transforms: Sequence[Transform] = (),
         lookahead_models_adversary: bool = False,
@@ -202,7 +208,11 @@ class LIOLoss(PGLoss):
                 raise ValueError(f"outer_epsilon must be in [0, 1], got {outer_epsilon}")
             outer_epsilon = float(outer_epsilon)
         F.check_coefficients(
-            lookahead_lr=lookahead_lr, gamma=gamma, entropy_coeff=entropy_coeff, cost_coeff=cost_coeff
+            policy_net.param_shape,
+            lookahead_lr=lookahead_lr,
+            gamma=gamma,
+            entropy_coeff=entropy_coeff,
+            cost_coeff=cost_coeff,
         )
         incentive_net = find_submodule(incentive_network, FunctionalIncentive, "incentive_network")
         if policy_net.n_agents != incentive_net.n_agents:
@@ -225,8 +235,8 @@ class LIOLoss(PGLoss):
         self.cost_units = cost_units
         self.incentive_net: FunctionalIncentive = incentive_net
         self.convert_to_functional(incentive_network, "incentive_network")
-        self.lookahead_lr = float(lookahead_lr)
-        self.cost_coeff = float(cost_coeff)
+        self.lookahead_lr = R.row_value(lookahead_lr)
+        self.cost_coeff = R.row_value(cost_coeff)
         self.act_transforms = list(act_transforms)
         self.lookahead_models_adversary = bool(lookahead_models_adversary)
         self.separate_givers = (n_agents > 2) if separate_givers is None else bool(separate_givers)
@@ -320,7 +330,7 @@ class LIOLoss(PGLoss):
         j_model = self._inner_objective(
             theta_in, obs.unsqueeze(0), action.unsqueeze(0), learning_reward, valid.unsqueeze(0), scale, p + 1
         )
-        model_params = policy_step(j_model, theta_in, self.lookahead_lr, create_graph=True)
+        model_params = policy_step(j_model, theta_in, self.lookahead_lr, create_graph=True, lead=1)
         if self._has_hidden_transforms():
             j_actual, next_params = self._actual_step(obs, action, reward, valid, inc)
         else:
@@ -434,7 +444,7 @@ class LIOLoss(PGLoss):
 
     def cost_loss(self, lookahead: Lookahead, tau: TensorDictBase) -> torch.Tensor:
         """Σ_i Σ_t γ^t Σ_{j≠i} |r_ηi^j(t)| on τ, times ``cost_coeff``."""
-        if self.cost_coeff == 0.0:
+        if R.all_zero(self.cost_coeff):
             return torch.zeros((), dtype=lookahead.incentive.dtype, device=lookahead.incentive.device)
         _, _, _, valid = self._read(tau)
         return self._cost(lookahead.incentive, valid).sum()
@@ -443,8 +453,9 @@ class LIOLoss(PGLoss):
         """Per-giver cost of giving ``[*P, N(i)]`` of ``[*B, T, N, N]`` incentives (``cost_units``)."""
         disc = F.discount_weights(inc.shape[-3], self.gamma, inc.dtype, inc.device)
         per_step = inc.abs().sum(-1) * (disc.unsqueeze(-1) * valid.unsqueeze(-1))
+        # (per row: the coefficient and r_max in double, then rounded, as the floats are)
         coeff = self.cost_coeff / (self.incentive_net.r_max if self.cost_units == "sigmoid" else 1.0)
-        return coeff * F.reduce_episodes(per_step, self.n_param_dims, 1)
+        return R.scale_rows(coeff, F.reduce_episodes(per_step, self.n_param_dims, 1))
 
     def giver_losses(
         self,
@@ -492,10 +503,10 @@ class LIOLoss(PGLoss):
             scale,
             self.n_param_dims + 1,
         )
-        theta_hat = policy_step(j_model, theta_in, self.lookahead_lr, create_graph=True)
+        theta_hat = policy_step(j_model, theta_in, self.lookahead_lr, create_graph=True, lead=1)
         obs_h, action_h, reward_h, valid_h = self._read(post)
         loss = self._outer_value(theta_hat, obs_h, action_h, reward_h, valid_h, 1, giver=giver)
-        if self.cost_coeff == 0.0:
+        if R.all_zero(self.cost_coeff):
             cost = torch.zeros((), dtype=loss.dtype, device=loss.device)
         else:
             cost = self._cost(inc, valid)[..., giver].sum()

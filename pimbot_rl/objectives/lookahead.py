@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import torch
 
+from pimbot_rl.modules import rows as R
 from pimbot_rl.objectives import functional as F
 
 LOOKAHEAD_MODES = ("create_graph", "first_order")
@@ -46,13 +47,20 @@ class Lookahead(NamedTuple):
 
 
 def policy_step(
-    objective: torch.Tensor, params: Sequence[torch.Tensor], lr: float, *, create_graph: bool = False
+    objective: torch.Tensor,
+    params: Sequence[torch.Tensor],
+    lr: R.RowValue,
+    *,
+    create_graph: bool = False,
+    lead: int = 0,
 ) -> list[torch.Tensor]:
     """One gradient-ascent step ``θ + lr · ∇θ Σ objective`` of every parameter tensor.
 
     With ``create_graph=True`` the result keeps its graph to whatever ``objective`` depends on
     (η through the learning reward): the second-order path. Otherwise it is detached. The graph
-    of ``objective`` is kept either way (the caller may still differentiate it).
+    of ``objective`` is kept either way (the caller may still differentiate it). ``lr`` is a
+    float or one step size per row, whose dims start at dim ``lead`` of every parameter
+    (after the giver copies, :mod:`pimbot_rl.modules.rows`).
 
     Examples:
         >>> theta = torch.tensor([1.0, 2.0], requires_grad=True)
@@ -60,7 +68,7 @@ def policy_step(
         [0.5, 1.0]
     """
     grads = torch.autograd.grad(objective.sum(), params, retain_graph=True, create_graph=create_graph)
-    stepped = F.sgd_step(params, grads, lr)
+    stepped = F.sgd_step(params, grads, lr, lead=lead)
     return stepped if create_graph else [t.detach() for t in stepped]
 
 
@@ -88,7 +96,7 @@ def first_order_incentive_loss(
     learning_returns: torch.Tensor,
     valid: torch.Tensor,
     scale: torch.Tensor | None,
-    lr: float,
+    lr: R.RowValue,
     n_param_dims: int,
 ) -> torch.Tensor:
     """Σ_i loss_i with the exact bilevel η-gradient, without a second-order graph (SCIENCE.md §3.6).
@@ -103,7 +111,8 @@ def first_order_incentive_loss(
             per copy, with graph to η.
         valid: ``[*P, *E, T]`` valid steps of τ.
         scale: ``[G, *P, *E, T, N]`` objective scale of the recipients, or ``None``.
-        lr: β, the step size of the inner step.
+        lr: β, the step size of the inner step (a float, or one per row: a tensor of the
+            parameter batch shape, multiplying each row's term before the sum).
         n_param_dims: ``len(P)``.
 
     Returns ``value + (s - s.detach())`` with the surrogate ``s = β Σ_ij Σ_t D^ij_t G^j_t(η)``:
@@ -128,5 +137,8 @@ def first_order_incentive_loss(
     per_step = d * learning_returns * valid.unsqueeze(0).unsqueeze(-1)
     if scale is not None:
         per_step = per_step * scale
-    surrogate = lr * F.reduce_episodes(per_step, p + 1, 1).sum()
+    if R.is_rows(lr):  # [G, *P, N] per row, then summed
+        surrogate = R.scale_rows(lr, F.reduce_episodes(per_step, p + 1, 1), lead=1).sum()
+    else:
+        surrogate = lr * F.reduce_episodes(per_step, p + 1, 1).sum()
     return value + (surrogate - surrogate.detach())

@@ -18,6 +18,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from pimbot_rl import keys
+from pimbot_rl.modules import rows as R
 from pimbot_rl.modules.interfaces import FunctionalPolicy, find_submodule
 from pimbot_rl.objectives import functional as F
 
@@ -34,7 +35,8 @@ class PGLoss(LossModule):
 
     Keyword Args:
         gamma: discount (0.99).
-        entropy_coeff: weight of the entropy bonus.
+        entropy_coeff: weight of the entropy bonus: a number, or one per row (a tensor of the
+            policy's ``param_shape``, :mod:`pimbot_rl.modules.rows`).
         learn_transforms: learn-time manipulations (reverse policy) applied to what the agents
             learn from (there are no incentives in this baseline).
 
@@ -83,15 +85,16 @@ class PGLoss(LossModule):
         actor_network: torch.nn.Module,
         *,
         gamma: float = 0.99,
-        entropy_coeff: float = 0.01,
+        entropy_coeff: R.RowValue = 0.01,
         learn_transforms: Sequence[Transform] = (),
     ) -> None:
         super().__init__()
-        F.check_coefficients(gamma=gamma, entropy_coeff=entropy_coeff)
-        self.policy_net: FunctionalPolicy = find_submodule(actor_network, FunctionalPolicy, "actor_network")
+        policy_net: FunctionalPolicy = find_submodule(actor_network, FunctionalPolicy, "actor_network")
+        F.check_coefficients(policy_net.param_shape, gamma=gamma, entropy_coeff=entropy_coeff)
+        self.policy_net = policy_net
         self.convert_to_functional(actor_network, "actor_network")
         self.gamma = float(gamma)
-        self.entropy_coeff = float(entropy_coeff)
+        self.entropy_coeff = R.row_value(entropy_coeff)
         self.learn_transforms = list(learn_transforms)
         self.n_agents = self.policy_net.n_agents
         self.n_param_dims = len(self.policy_net.param_shape)
@@ -152,7 +155,8 @@ class PGLoss(LossModule):
         probs = self.policy_net.functional(params, obs, n_param_dims=n_param_dims)
         logp, entropy = F.log_prob_and_entropy(probs, action)
         returns = F.discounted_returns(learning_reward, self.gamma, valid)
-        per_step = (logp * returns + self.entropy_coeff * entropy) * valid.unsqueeze(-1)
+        bonus = R.scale_rows(self.entropy_coeff, entropy, n_param_dims - len(self.policy_net.param_shape))
+        per_step = (logp * returns + bonus) * valid.unsqueeze(-1)
         if scale is not None:
             per_step = per_step * scale  # reverse policy: the whole objective changes sign
         return F.reduce_episodes(per_step, n_param_dims, 1)

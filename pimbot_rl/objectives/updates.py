@@ -19,6 +19,12 @@ reference runs them in one racy ``sess.run``; this is its deterministic version)
 
 ``adam_eps_style="tf"`` reproduces TensorFlow 1's Adam, which adds ε to √v̂ *before* the
 bias correction of the step size: torch's Adam with ε_t = ε / √(1 − β₂ᵗ) at step t.
+
+The learning rates are floats (torch's fused Adam, as always), or one per row of the seed dim
+(a packed sweep over them, :mod:`pimbot_rl.modules.rows`): each optimiser is then a
+:class:`~pimbot_rl.objectives.optim.RowAdam`, whose state has torch Adam's layout, and
+:meth:`IncentiveUpdater.state_dict` gives any block of rows the state an updater of those rows
+alone would hold.
 """
 
 from __future__ import annotations
@@ -30,8 +36,10 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from pimbot_rl.modules import rows as R
 from pimbot_rl.objectives.lio import LIOLoss
 from pimbot_rl.objectives.lookahead import Lookahead
+from pimbot_rl.objectives.optim import RowAdam
 
 ADAM_EPS_STYLES = ("torch", "tf")
 
@@ -45,7 +53,9 @@ class IncentiveUpdater:
     Keyword Args:
         lr_incentive: Adam learning rate of the incentive objective (LIO: 1e-3).
         lr_cost: Adam learning rate of the cost of giving (LIO: 1e-4; ignored when the loss
-            has ``cost_coeff == 0``).
+            has ``cost_coeff == 0`` in every row). Either rate is a number, or a tensor of the
+            networks' ``param_shape`` ``[n_rows]``, one rate per row (then a
+            :class:`~pimbot_rl.objectives.optim.RowAdam` steps the rows).
         adam_eps_style: ``"torch"`` (default) or ``"tf"`` (TensorFlow 1's ε placement).
         eps: Adam's ε (1e-8 in both frameworks).
         fused: use torch's fused Adam kernel (default: on CPU and CUDA).
@@ -79,8 +89,8 @@ class IncentiveUpdater:
         self,
         loss: LIOLoss,
         *,
-        lr_incentive: float,
-        lr_cost: float,
+        lr_incentive: R.RowValue,
+        lr_cost: R.RowValue,
         adam_eps_style: str = "torch",
         eps: float = 1e-8,
         fused: bool | None = None,
@@ -88,9 +98,18 @@ class IncentiveUpdater:
     ) -> None:
         if adam_eps_style not in ADAM_EPS_STYLES:
             raise ValueError(f"adam_eps_style must be 'torch' or 'tf', got {adam_eps_style!r}")
+        shape = tuple(loss.policy_net.param_shape)
         for name, v in (("lr_incentive", lr_incentive), ("lr_cost", lr_cost), ("eps", eps)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if isinstance(v, torch.Tensor) and name != "eps":
+                R.check_rows(name, v, shape)
+                if len(shape) != 1:
+                    raise ValueError(f"{name}: one rate per row needs a single seed dim, got {list(shape)}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if R.is_rows(lr_incentive):
+            lr_incentive = R.row_value(lr_incentive)
+        if R.is_rows(lr_cost):
+            lr_cost = R.row_value(lr_cost)
         self.loss = loss
         self.mode = loss.incentive_update
         #: the rule actually run: with two agents loss_i depends on η_i alone and the coupled
@@ -101,9 +120,17 @@ class IncentiveUpdater:
         eta = loss.incentive_net.parameter_list()
         if fused is None:
             fused = eta[0].device.type in ("cpu", "cuda")
-        has_cost = loss.cost_coeff > 0
+        has_cost = R.any_positive(loss.cost_coeff)
+        #: the param group of a torch Adam of these settings (the layout of a state of rows alone)
+        self._adam_group = {
+            k: v
+            for k, v in torch.optim.Adam([eta[0]], lr=1.0, eps=self.eps, fused=fused).param_groups[0].items()
+            if k != "params"
+        }
 
-        def adam(params: Sequence[torch.Tensor], lr: float) -> torch.optim.Adam:
+        def adam(params: Sequence[torch.Tensor], lr: R.RowValue) -> torch.optim.Optimizer:
+            if R.is_rows(lr):
+                return RowAdam(list(params), lr=lr, eps=self.eps)
             return torch.optim.Adam(list(params), lr=lr, eps=self.eps, fused=fused)
 
         if self.rule == "own":
@@ -125,7 +152,7 @@ class IncentiveUpdater:
         return self.rule == "own"
 
     # ------------------------------------------------------------------ steps
-    def _step(self, opt: torch.optim.Adam, grads: Sequence[torch.Tensor]) -> None:
+    def _step(self, opt: torch.optim.Optimizer, grads: Sequence[torch.Tensor]) -> None:
         params = opt.param_groups[0]["params"]
         for p, g in zip(params, grads):
             p.grad = g
@@ -182,21 +209,44 @@ class IncentiveUpdater:
         out += [(f"cost optimiser {i}", o) for i, o in enumerate(self.opt_cost)]
         return out
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self, rows: slice | None = None, *, cost: bool = True) -> dict[str, Any]:
         """Optimiser states.
 
         In ``own`` mode the layout of earlier checkpoints (``opt_incentive`` / ``opt_cost`` single
         states) is kept.
+
+        With ``rows`` (a block of the seed dim), the state an updater of those rows alone holds:
+        every tensor with the seed dim cut to the rows (the scalar ``step`` counts kept), and a
+        :class:`~pimbot_rl.objectives.optim.RowAdam`'s group in torch Adam's layout, with the
+        rows' learning rate as a float when they share one (the rows of one packed job always
+        do). ``cost=False`` leaves out the cost optimisers: rows whose ``cost_coeff`` is 0
+        have none alone (their rows of a shared one never move).
         """
+        inc = [self._state(o, rows) for o in self.opt_incentive]
+        costs = [self._state(o, rows) for o in self.opt_cost] if cost else []
         if self.rule == "own":
-            return {
-                "opt_incentive": self.opt_incentive[0].state_dict(),
-                "opt_cost": self.opt_cost[0].state_dict() if self.opt_cost else None,
-            }
-        return {
-            "opt_incentive": [o.state_dict() for o in self.opt_incentive],
-            "opt_cost": [o.state_dict() for o in self.opt_cost],
-        }
+            return {"opt_incentive": inc[0], "opt_cost": costs[0] if costs else None}
+        return {"opt_incentive": inc, "opt_cost": costs}
+
+    def _state(self, opt: torch.optim.Optimizer, rows: slice | None) -> dict[str, Any]:
+        state = opt.state_dict()
+        if rows is None:
+            return state
+        cut = {i: {k: _cut(v, rows) for k, v in s.items()} for i, s in state["state"].items()}
+        groups = []
+        for g in state["param_groups"]:
+            if isinstance(opt, RowAdam):
+                lr = g["lr"][rows]
+                lr = float(lr[0]) if bool((lr == lr[0]).all()) else lr.clone()
+                g = {
+                    **self._adam_group,
+                    "lr": lr,
+                    "betas": g["betas"],
+                    "eps": g["eps"],
+                    "params": g["params"],
+                }
+            groups.append(dict(g))
+        return {"state": cut, "param_groups": groups}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Load the states :meth:`state_dict` saved; a wrong number of states raises ``ValueError``."""
@@ -211,3 +261,10 @@ class IncentiveUpdater:
             raise ValueError(f"expected {len(self.opt_cost)} cost optimiser states ({self.mode} update)")
         for o, s in zip([*self.opt_incentive, *self.opt_cost], [*inc, *cost]):
             o.load_state_dict(s)
+
+
+def _cut(value: Any, rows: slice) -> Any:
+    """An optimiser state entry of the rows ``rows`` (a tensor without the seed dim is kept whole)."""
+    if not isinstance(value, torch.Tensor):
+        return value
+    return value[rows].clone() if value.dim() >= 1 else value.clone()
