@@ -4,19 +4,26 @@
 parameters per seed), the adversary's manipulations and the receivers' defences, the loss and
 the incentive optimisers; :func:`build_callbacks` makes the loggers, progress bar and video
 the config asks for. Invalid arguments become a :class:`ConfigError` naming the field.
+
+The numeric hyperparameters of :data:`ROW_ALGORITHM_FIELDS` may differ from row to row (the
+jobs of a packed sweep, :mod:`pimbot_rl.trainers.packed`): :func:`row_hyperparameters` turns
+the rows' configs into what the learner takes, a float wherever the rows agree (exactly what a
+run alone uses) and a per-row tensor where they differ (:mod:`pimbot_rl.modules.rows`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
 from pimbot_rl import keys
-from pimbot_rl.config.schema import ConfigError, TrainConfig
+from pimbot_rl.config.schema import AlgorithmConfig, ConfigError, TrainConfig
 from pimbot_rl.envs import GameCore
 from pimbot_rl.envs.registry import make_core
+from pimbot_rl.modules import rows as R
 from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
 from pimbot_rl.objectives.lio import LIOLoss
 from pimbot_rl.objectives.pg import PGLoss
@@ -24,6 +31,40 @@ from pimbot_rl.objectives.updates import IncentiveUpdater
 from pimbot_rl.trainers.callbacks import Callback, EvalVideoCallback, LoggerCallback, ProgressBar
 from pimbot_rl.transforms import AgentTransform
 from pimbot_rl.transforms.registry import build_transforms
+
+#: the algorithm fields that may take one value per row: the learner takes each as a float, or
+#: as a ``[rows]`` tensor where the rows differ (learning rates, coefficients, ``r_max``); the ε
+#: schedule is evaluated per row (:meth:`~pimbot_rl.trainers.Trainer.epsilon`)
+ROW_ALGORITHM_FIELDS = (
+    "lr_actor",
+    "lr_incentive",
+    "lr_cost",
+    "cost_coeff",
+    "entropy_coeff",
+    "r_max",
+    "epsilon_start",
+    "epsilon_end",
+    "epsilon_div",
+)
+#: those the learner takes as values (the ε schedule's fields are read by the trainer)
+_ROW_VALUES = ("lr_actor", "lr_incentive", "lr_cost", "cost_coeff", "entropy_coeff", "r_max", "epsilon_start")
+
+
+def row_hyperparameters(
+    algorithms: Sequence[AlgorithmConfig], device: torch.device | str | None = None
+) -> dict[str, Any]:
+    """The per-row hyperparameters of rows whose configs are ``algorithms`` (one per row).
+
+    Each of the learner's fields becomes :func:`~pimbot_rl.modules.rows.per_row` of the rows'
+    values: a float when they agree, else a ``float64`` ``[rows]`` tensor on ``device``.
+
+    Examples:
+        >>> a, b = AlgorithmConfig(), AlgorithmConfig(lr_actor=1e-3)
+        >>> h = row_hyperparameters([a, a, b])
+        >>> h["lr_incentive"], h["lr_actor"].tolist()
+        (0.001, [0.0001, 0.0001, 0.001])
+    """
+    return {name: R.per_row([getattr(a, name) for a in algorithms], device=device) for name in _ROW_VALUES}
 
 
 @dataclass
@@ -73,16 +114,19 @@ def build_learner(
     *,
     seeds: Sequence[int] | None = None,
     transforms: tuple[list[AgentTransform], list[AgentTransform]] | None = None,
+    hparams: dict[str, Any] | None = None,
 ) -> Learner:
     """Everything ``cfg`` trains, for its seeds, on ``device``.
 
     Seed ``s`` initialises its policy and then its incentive network from one generator
     seeded with ``s``, so a seed's initial weights do not depend on the other seeds.
     ``seeds`` / ``transforms`` (act, learn) replace the config's (a packed trainer's rows and
-    its groups' transforms, :mod:`pimbot_rl.trainers.packed`).
+    its groups' transforms, :mod:`pimbot_rl.trainers.packed`), and ``hparams`` (of
+    :func:`row_hyperparameters`, one value per row) the config's values of those fields.
     """
     a = cfg.algorithm
     seeds = cfg.seed_list if seeds is None else [int(s) for s in seeds]
+    h = row_hyperparameters([a], device) if hparams is None else hparams
     core = build_core(cfg)
     gens = [torch.Generator().manual_seed(int(s) & 0x7FFFFFFFFFFFFFFF) for s in seeds]
     shape = (len(seeds),)
@@ -92,7 +136,7 @@ def build_learner(
         core.n_agents,
         a.policy_hidden,
         shape,
-        epsilon=a.epsilon_start,
+        epsilon=h["epsilon_start"],
         generators=gens,
     ).to(device)
     act_transforms, learn_transforms = build_run_transforms(cfg, core) if transforms is None else transforms
@@ -102,24 +146,26 @@ def build_learner(
                 f"manipulation={cfg.manipulation['name']}: it trains the adversary's incentive function, "
                 f"which algorithm={a.name} does not have; use algorithm=lio or lio_reference"
             )
-        loss = PGLoss(policy, gamma=a.gamma, entropy_coeff=a.entropy_coeff, learn_transforms=learn_transforms)
+        loss = PGLoss(
+            policy, gamma=a.gamma, entropy_coeff=h["entropy_coeff"], learn_transforms=learn_transforms
+        )
         return Learner(core, policy, None, act_transforms, learn_transforms, loss, None)
     incentive = IncentiveNet(
         core.obs_dim,
         core.n_actions,
         core.n_agents,
         a.incentive_hidden,
-        a.r_max,
+        h["r_max"],
         shape,
         generators=gens,
     ).to(device)
     loss = LIOLoss(
         policy,
         incentive,
-        lookahead_lr=a.lr_actor,
+        lookahead_lr=h["lr_actor"],
         gamma=a.gamma,
-        entropy_coeff=a.entropy_coeff,
-        cost_coeff=a.cost_coeff,
+        entropy_coeff=h["entropy_coeff"],
+        cost_coeff=h["cost_coeff"],
         act_transforms=act_transforms,
         learn_transforms=learn_transforms,
         lookahead_models_adversary=a.lookahead_models_adversary,
@@ -131,7 +177,7 @@ def build_learner(
     )
     loss.diagnostics = False
     updater = IncentiveUpdater(
-        loss, lr_incentive=a.lr_incentive, lr_cost=a.lr_cost, adam_eps_style=a.adam_eps_style
+        loss, lr_incentive=h["lr_incentive"], lr_cost=h["lr_cost"], adam_eps_style=a.adam_eps_style
     )
     return Learner(core, policy, incentive, act_transforms, learn_transforms, loss, updater)
 

@@ -3,12 +3,17 @@
 Seeds are already a batch dimension: the cost of an iteration is per torch call, not per
 row. A :class:`PackedTrainer` adds *condition groups* to the same dimension. It trains the
 jobs of a grid or a sweep that share one room, one learner and one set of network shapes
-(everything but their condition and their seeds, :func:`pack_key`) as consecutive row blocks
-of one batch:
+(everything but their condition, their seeds and their numeric hyperparameters,
+:func:`pack_key`) as consecutive row blocks of one batch:
 
 * every job keeps its own seeds, manipulation, defence and adversary. Its transforms are
   built exactly as for the job alone and wrapped in a
   :class:`~pimbot_rl.transforms.groups.RowGroup` that applies them to the job's rows only;
+* every job keeps its own learning rates, cost and entropy coefficients, ``r_max`` and ε
+  schedule (:data:`PACKED_ALGORITHM_FIELDS`): where the jobs of a pack agree on one, the
+  learner uses it as a float, exactly as alone; where they differ, as a per-row tensor
+  (:mod:`pimbot_rl.modules.rows`), and the Adams become
+  :class:`~pimbot_rl.objectives.optim.RowAdam` (torch Adam's state layout);
 * every row draws from its own seed's stream and initialises from its own seed, and the
   losses, Adam and the lookahead are row-wise, so a job trains the same run packed as alone
   (to the float rounding by which rows of different batch sizes differ, tested);
@@ -49,7 +54,12 @@ from pimbot_rl.config.schema import RUN_ONLY_FIELDS, ConfigError, TrainConfig, c
 from pimbot_rl.trainers import checkpoint as checkpoint_api
 from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers import nonfinite
-from pimbot_rl.trainers.build import build_callbacks, build_core, build_run_transforms
+from pimbot_rl.trainers.build import (
+    ROW_ALGORITHM_FIELDS,
+    build_callbacks,
+    build_core,
+    build_run_transforms,
+)
 from pimbot_rl.trainers.callbacks import Callback
 from pimbot_rl.trainers.errors import NonFiniteError
 from pimbot_rl.trainers.run_dir import locked, open_run
@@ -61,8 +71,15 @@ log = logging.getLogger("pimbot_rl")
 #: the checkpoint entries whose tensors have the seed (row) dim first
 _ROW_ENTRIES = ("policy", "incentive", "opt_incentive", "opt_cost")
 
-#: the fields in which the jobs of one pack may differ (besides the run-only fields)
+#: the fields in which the jobs of one pack may differ (besides the run-only fields and
+#: :data:`PACKED_ALGORITHM_FIELDS`)
 PACKED_FIELDS = ("manipulation", "defence", "adversary", "seed", "n_seeds", "seeds")
+
+#: the ``algorithm`` fields in which the jobs of one pack may differ: numeric hyperparameters
+#: the learner takes per row. Every other algorithm field splits packs, the incentive update
+#: rule (``incentive_update``, ``lio`` vs ``lio_reference``) included: it is another code path,
+#: not another number; so do ``name``, ``gamma``, the hidden sizes, ``lookahead_mode`` and the rest
+PACKED_ALGORITHM_FIELDS = ROW_ALGORITHM_FIELDS
 
 
 def unpackable_reason(cfg: TrainConfig) -> str | None:
@@ -79,13 +96,20 @@ def unpackable_reason(cfg: TrainConfig) -> str | None:
 def pack_key(cfg: TrainConfig) -> str:
     """Jobs with equal keys can train in one process (a string; equal = same pack).
 
-    Everything but :data:`PACKED_FIELDS` and the run-only fields must agree; a job that
-    :func:`unpackable_reason` refuses gets a key of its own (its run directory).
+    Everything but :data:`PACKED_FIELDS`, ``algorithm.`` :data:`PACKED_ALGORITHM_FIELDS` and
+    the run-only fields must agree (the room, the episodes, ``gamma``, the algorithm and its
+    incentive update rule, the network sizes, ...); a job that :func:`unpackable_reason`
+    refuses gets a key of its own (its run directory).
 
     Examples:
+        >>> from pimbot_rl.config.schema import AlgorithmConfig
         >>> a = TrainConfig(manipulation={"name": "fake_incentive"}, run_dir="a")
         >>> b = TrainConfig(manipulation={"name": "none"}, seed=5, run_dir="b")
         >>> pack_key(a) == pack_key(b), pack_key(a) == pack_key(TrainConfig(episodes=10, run_dir="c"))
+        (True, False)
+        >>> lr = TrainConfig(algorithm=AlgorithmConfig(lr_actor=1e-3, r_max=3.0), run_dir="d")
+        >>> gamma = TrainConfig(algorithm=AlgorithmConfig(gamma=0.9), run_dir="e")
+        >>> pack_key(a) == pack_key(lr), pack_key(a) == pack_key(gamma)
         (True, False)
     """
     cfg = cfg.validate()
@@ -106,6 +130,10 @@ def _packed_view(cfg: TrainConfig) -> dict[str, Any]:
     d = cfg.to_dict()
     for k in (*RUN_ONLY_FIELDS, *PACKED_FIELDS):
         d.pop(k, None)
+    algorithm = d.get("algorithm")
+    if isinstance(algorithm, dict):
+        for k in PACKED_ALGORITHM_FIELDS:
+            algorithm.pop(k, None)
     return d
 
 
@@ -173,7 +201,8 @@ class PackedTrainer(Trainer):
 
     Args:
         cfgs: the jobs' configs, each with its own ``run_dir``; they may differ only in
-            :data:`PACKED_FIELDS` and the run-only fields.
+            :data:`PACKED_FIELDS`, ``algorithm.`` :data:`PACKED_ALGORITHM_FIELDS` and the
+            run-only fields.
         callbacks: extra callbacks of the pack (they see the whole batch).
 
     ``train()`` returns one summary per job, in order (the summary of :meth:`Trainer.train`).
@@ -191,7 +220,8 @@ class PackedTrainer(Trainer):
             if diff:
                 raise ValueError(
                     f"{c.run_dir} cannot join the pack of {cfgs[0].run_dir}: they differ in "
-                    f"{', '.join(diff)} (a pack shares everything but {', '.join(PACKED_FIELDS)})"
+                    f"{', '.join(diff)} (a pack shares everything but {', '.join(PACKED_FIELDS)}, "
+                    f"algorithm.{{{','.join(PACKED_ALGORITHM_FIELDS)}}} and the run-only fields)"
                 )
         dirs = [str(Path(c.run_dir).absolute()) for c in cfgs]
         dup = sorted({d for d in dirs if dirs.count(d) > 1})
@@ -224,7 +254,8 @@ class PackedTrainer(Trainer):
             learn += [RowGroup(t, start=start, stop=stop, n_rows=n_rows) for t in own[1]]
             start = stop
         seeds = [s for j in self.jobs for s in j.seeds]
-        self._build(engine, seeds, (act, learn), callbacks)
+        algorithms = [j.cfg.algorithm for j in self.jobs for _ in j.seeds]
+        self._build(engine, seeds, (act, learn), callbacks, algorithms)
         self.run_dir = self.jobs[0].run_dir  # (the pack's own messages name its first job)
 
     # -------------------------------------------------------------- state
@@ -232,13 +263,16 @@ class PackedTrainer(Trainer):
         """``job``'s checkpoint: the rows of every tensor, in the layout of the job run alone."""
         full = checkpoint_api.trainer_state(self)
         rows = job.rows
-        optimizers = {k: full[k] for k in ("opt_incentive", "opt_cost")}
+        if self.updater is None:
+            optimizers: dict[str, Any] = {"opt_incentive": None, "opt_cost": None}
+        else:  # (a job with cost_coeff 0 has no cost optimiser alone: its rows of the pack's never move)
+            optimizers = self.updater.state_dict(rows, cost=job.cfg.algorithm.cost_coeff > 0)
         return {
             "config": job.cfg.to_dict(),
             "episode": self.episode,
             "policy": [p[rows].clone() for p in full["policy"]],
             "incentive": [p[rows].clone() for p in full["incentive"]],
-            **_rows_of(optimizers, rows),
+            **optimizers,
             "streams": {"seeds": list(job.seeds), "counter": self.streams.counter},
             "eval_streams": {
                 "seeds": [s ^ EVAL_SALT for s in job.seeds],
@@ -263,6 +297,7 @@ class PackedTrainer(Trainer):
                 + ", ".join(f"{d}: {'fresh' if e is None else e}" for d, e in episodes.items())
                 + " (the packing launcher packs jobs by their checkpoint's episode)"
             )
+        states = self._with_cost_states(states)
         merged = {k: _concat_rows([s[k] for s in states]) for k in _ROW_ENTRIES}
         merged["episode"] = states[0]["episode"]
         merged["config"] = self.cfg.to_dict()
@@ -291,6 +326,23 @@ class PackedTrainer(Trainer):
             job.last_checkpoint_episode = self.episode
             job.resume_state = None
         self.last_checkpoint_episode = self.episode
+
+    def _with_cost_states(self, states: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """``states`` where a job without a cost optimiser (cost_coeff 0) gets zero moments in the pack's.
+
+        Its rows of the pack's cost optimisers get zero gradients, so their moments are zero
+        whatever the step count (which all jobs at one episode share).
+        """
+        if self.updater is None or not self.updater.opt_cost:
+            return states
+        has = [bool(s.get("opt_cost")) for s in states]
+        if all(has) or not any(has):
+            return states
+        template = states[has.index(True)]["opt_cost"]
+        return [
+            s if ok else {**s, "opt_cost": _zero_rows(template, job.n_seeds)}
+            for s, ok, job in zip(states, has, self.jobs)
+        ]
 
     def save_checkpoint(self) -> Path:
         """Write every job's ``checkpoint.pt`` (its rows); a non-finite state is never written."""
@@ -411,19 +463,23 @@ class PackedTrainer(Trainer):
         self._fire("on_evaluation_end", metrics, rows)
 
 
-def _rows_of(obj: Any, rows: slice) -> Any:
-    """``obj`` (nested dicts/lists of an optimiser state) with every tensor of dim >= 1 cut to ``rows``."""
+def _zero_rows(obj: Any, n: int) -> Any:
+    """``obj`` (nested dicts/lists of an optimiser state) with every tensor of dim >= 1 as ``n`` zero rows."""
     if isinstance(obj, torch.Tensor):
-        return obj[rows].clone() if obj.dim() >= 1 else obj.clone()
+        return obj.new_zeros((n, *obj.shape[1:])) if obj.dim() >= 1 else obj.clone()
     if isinstance(obj, dict):
-        return {k: _rows_of(v, rows) for k, v in obj.items()}
+        return {k: _zero_rows(v, n) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return type(obj)(_rows_of(v, rows) for v in obj)
+        return type(obj)(_zero_rows(v, n) for v in obj)
     return obj
 
 
 def _concat_rows(states: Sequence[Any]) -> Any:
-    """The inverse of :func:`_rows_of` over the jobs: tensors of dim >= 1 concatenated by rows."""
+    """Tensors of dim >= 1 concatenated by rows over the jobs' states (the inverse of cutting them).
+
+    A scalar tensor (an optimiser's ``step``) must be the same in every job; anything else is
+    the first job's (a per-row learning rate stays the pack's own on loading).
+    """
     first = states[0]
     if isinstance(first, torch.Tensor):
         if first.dim() == 0:

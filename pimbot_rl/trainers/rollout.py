@@ -34,7 +34,7 @@ def rollout(
     batch_shape: Sequence[int],
     streams: SeedStreams,
     *,
-    epsilon: float,
+    epsilon: float | torch.Tensor,
     act_transforms: Sequence = (),
     generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
@@ -51,7 +51,7 @@ def rollout(
         batch_shape: ``(S, E)``; ``S`` must equal the seed dim of the networks and of
             ``streams``.
         streams: per-seed random streams (one draw per step).
-        epsilon: exploration ε of the policy mixture.
+        epsilon: exploration ε of the policy mixture: a number, or one per seed row (``[S]``).
         act_transforms: act-time manipulations (bypass, fake incentive, ...), applied to the
             move and incentive before the env sees them; what they produce is what is recorded.
             Those that rewrite the move run before the incentive function (which sees the

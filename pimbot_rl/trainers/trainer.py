@@ -29,11 +29,12 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-from pimbot_rl.config.schema import TrainConfig
+from pimbot_rl.config.schema import AlgorithmConfig, TrainConfig
+from pimbot_rl.modules import rows as R
 from pimbot_rl.trainers import checkpoint as checkpoint_api
 from pimbot_rl.trainers import io as rio
 from pimbot_rl.trainers import nonfinite
-from pimbot_rl.trainers.build import build_callbacks, build_learner
+from pimbot_rl.trainers.build import build_callbacks, build_learner, row_hyperparameters
 from pimbot_rl.trainers.callbacks import Callback
 
 # the errors are raised here and were defined here: this stays a place to import them from
@@ -93,10 +94,13 @@ class Trainer:
         seeds: Sequence[int],
         transforms: tuple[list, list] | None,
         callbacks: Sequence[Callback],
+        algorithms: Sequence[AlgorithmConfig] | None = None,
     ) -> None:
         """Build the learner of ``cfg`` for the rows ``seeds``.
 
-        ``transforms`` (act, learn) replace the config's, for a packed trainer's groups.
+        ``transforms`` (act, learn) replace the config's, for a packed trainer's groups, and
+        ``algorithms`` (one per row) its numeric hyperparameters
+        (:data:`~pimbot_rl.trainers.build.ROW_ALGORITHM_FIELDS`; default: ``cfg.algorithm``'s).
         """
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
@@ -104,7 +108,14 @@ class Trainer:
         self.seeds = list(seeds)
         self.n_seeds = len(self.seeds)
         self.game = cfg.env.game
-        parts = build_learner(cfg, self.device, seeds=self.seeds, transforms=transforms)
+        algorithms = [cfg.algorithm] * self.n_seeds if algorithms is None else list(algorithms)
+        if len(algorithms) != self.n_seeds:
+            raise ValueError(f"expected one algorithm config per row ({self.n_seeds}), got {len(algorithms)}")
+        #: every row's hyperparameters: floats where the rows agree, per-row tensors where not
+        self.hparams = row_hyperparameters(algorithms, self.device)
+        #: every row's ε schedule (start, end, div)
+        self._epsilon_schedules = [(a.epsilon_start, a.epsilon_end, a.epsilon_div) for a in algorithms]
+        parts = build_learner(cfg, self.device, seeds=self.seeds, transforms=transforms, hparams=self.hparams)
         self.core, self.policy, self.incentive = parts.core, parts.policy, parts.incentive
         self.act_transforms, self.learn_transforms = parts.act_transforms, parts.learn_transforms
         self.loss, self.updater = parts.loss, parts.updater
@@ -135,10 +146,14 @@ class Trainer:
         self.columns = metric_columns(self.game, self.n_agents, extras)
 
     # --------------------------------------------------------------- state
-    def epsilon(self) -> float:
-        """The exploration ε at the current episode (the config's linear decay, :func:`epsilon_at`)."""
-        a = self.cfg.algorithm
-        return epsilon_at(self.episode, a.epsilon_start, a.epsilon_end, a.epsilon_div)
+    def epsilon(self) -> float | torch.Tensor:
+        """The exploration ε at the current episode (the config's linear decay, :func:`epsilon_at`).
+
+        A float; in a packed trainer whose jobs' schedules give their rows different values
+        at this episode, a ``float64`` tensor of one ε per row (:func:`~pimbot_rl.modules.rows.per_row`).
+        """
+        at = {s: epsilon_at(self.episode, *s) for s in set(self._epsilon_schedules)}
+        return R.per_row([at[s] for s in self._epsilon_schedules], device=self.device)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue bit-identically (:func:`~pimbot_rl.trainers.checkpoint.trainer_state`)."""
@@ -191,7 +206,7 @@ class Trainer:
         self,
         batch: tuple[int, int],
         streams: SeedStreams,
-        epsilon: float,
+        epsilon: float | torch.Tensor,
         params: list[torch.Tensor] | None = None,
         act_transforms=None,
         training: bool = False,
@@ -214,7 +229,7 @@ class Trainer:
     def iteration(self) -> dict[str, torch.Tensor]:
         """One LIO (or PG) iteration for every seed; returns the loss tensors."""
         eps = self.epsilon()
-        self.policy.epsilon.fill_(eps)
+        self.policy.set_epsilon(eps)
         batch = (self.n_seeds, self.cfg.episodes_per_iter)
         for t in self.transforms:
             t.set_episode(self.episode)
@@ -228,7 +243,7 @@ class Trainer:
             grads = torch.autograd.grad(out["loss_actor"], theta)
             with torch.no_grad():
                 for p, g in zip(theta, grads):
-                    p.sub_(self.cfg.algorithm.lr_actor * g)
+                    p.sub_(R.scale_rows(self.hparams["lr_actor"], g))
             return {"loss_actor": out["loss_actor"].detach()}
         la = self.loss.lookahead(tau, differentiable=self.updater.needs_differentiable_lookahead)
         tau_hat = self._rollout(batch, self.streams, eps, params=la.next_params, training=True)
@@ -241,7 +256,10 @@ class Trainer:
         """Evaluate every seed on ``n_eval`` episodes with ε = 0 (the adversary keeps manipulating)."""
         td = self._rollout((self.n_seeds, self.cfg.n_eval), self.eval_streams, 0.0)
         metrics = episode_metrics(td, self.game)
-        metrics["epsilon"] = torch.full((self.n_seeds,), self.epsilon())
+        eps = self.epsilon()
+        metrics["epsilon"] = (
+            eps.to(device="cpu", dtype=torch.float32) if R.is_rows(eps) else torch.full((self.n_seeds,), eps)
+        )
         nonfinite.check_metrics(self, metrics)
         return metrics
 
