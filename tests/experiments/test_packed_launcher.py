@@ -63,6 +63,27 @@ def test_a_packed_multirun_gives_each_job_its_run_alone(tmp_path):
     assert again.returncode == 0 and (again.stderr + again.stdout).count("skipped:") == 3
 
 
+def test_a_learning_rate_sweep_trains_as_one_pack(tmp_path):
+    """Issue 14's sweep: jobs that differ in their learning rates share one pack (per-row rates)."""
+    sweep = ["algorithm.lr_incentive=1e-4,3e-3", "algorithm.lr_actor=1e-4,1e-3"]
+    out = _train_m(tmp_path, *sweep, *TINY, "hydra.launcher.n_workers=1")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "4 job(s) in 1 pack(s)" in out.stderr + out.stdout
+    runs = find_run_dirs(tmp_path / "sweep")
+    assert len(runs) == 4
+    for run in runs:
+        status = json.loads((run / "status.json").read_text())
+        assert status["status"] == "complete" and status["pack_jobs"] == 4
+        overrides = [p for p in run.name.split(",") if p.startswith("algorithm.lr_")]
+        assert len(overrides) == 2
+        name = "_".join(overrides).replace("=", "-")
+        alone = compose_config([*overrides, *TINY, f"run_dir={tmp_path / 'alone' / name}"])
+        Trainer(alone).train()
+        pd.testing.assert_frame_equal(
+            pd.read_csv(run / "eval.csv"), pd.read_csv(Path(alone.run_dir) / "eval.csv"), rtol=1e-5, atol=1e-5
+        )
+
+
 def test_a_job_with_a_bad_config_fails_alone(tmp_path):
     out = _train_m(tmp_path, "manipulation=fake_incentive", "adversary=0,5", *TINY)
     # agent 5 does not exist in ER(2,1): that job fails with the reason, the other trains
@@ -77,6 +98,11 @@ def test_plan_packs_keeps_rooms_and_resume_episodes_apart(tmp_path):
         return compose_config([*TINY, f"run_dir={tmp_path / '_'.join(ov).replace('=', '-')}", *ov])
 
     cfgs = [cfg("manipulation=none"), cfg("manipulation=fake_incentive"), cfg("env=ipd"), cfg("env=er_4_2")]
+    # numeric hyperparameters pack (one value per row); the update rule and gamma do not
+    rates = [cfg("algorithm.lr_actor=1e-3", "algorithm.lr_incentive=3e-3"), cfg("algorithm.r_max=3.0")]
+    assert [len(p.cfgs) for p in plan_packs([cfgs[0], *rates])] == [3]
+    other = [cfg("algorithm=lio_reference"), cfg("algorithm.gamma=0.9")]
+    assert sorted(len(p.cfgs) for p in plan_packs([cfgs[0], *other])) == [1, 1, 1]
     packs = plan_packs(cfgs)
     assert sorted(len(p.cfgs) for p in packs) == [1, 1, 2]
     assert packs[0].cfgs[0].env.name == "er_4_2"  # longest first
