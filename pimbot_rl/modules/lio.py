@@ -127,7 +127,7 @@ class PolicyNet(_AgentNet):
         if not isinstance(epsilon, torch.Tensor) and self.epsilon.dim() == 0:
             self.epsilon.fill_(epsilon)
             return
-        self.epsilon = self._epsilon_buffer(epsilon).to(self.epsilon.device)
+        self.epsilon = self._epsilon_buffer(epsilon).to(device=self.epsilon.device, dtype=self.epsilon.dtype)
 
     def _mixture(self, logits: torch.Tensor, eps, n_param_dims: int) -> torch.Tensor:
         """:func:`mixture_probs` of ``logits`` (``n_param_dims`` leading dims) with ε = ``eps``.

@@ -96,7 +96,7 @@ def check_rows(
             f"{name}: a per-row value must have the parameter batch shape {list(shape)} "
             f"(one value per row), got shape {list(value.shape)}"
         )
-    if value.is_complex() or not (value.is_floating_point() or value.dtype in _INT_DTYPES):
+    if value.is_complex() or value.dtype == torch.bool:
         raise ValueError(f"{name}: a per-row value must be a real tensor, got {value.dtype}")
     v = value.detach().to(torch.float64)
     bad_low = (v <= low) if low_open else (v < low)
@@ -110,9 +110,6 @@ def check_rows(
             f"{name} must be finite and in {lo}{low}, {hi} in every row, got {v.flatten().tolist()}"
         )
     return v
-
-
-_INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
 
 
 def row_view(value: RowValue, ndim: int, lead: int = 0, like: torch.Tensor | None = None) -> RowValue:

@@ -186,6 +186,39 @@ def test_coupled_four_agent_jobs_with_other_hyperparameters_pack(tmp_path):
         _same_layout(*(load_checkpoint(Path(x.run_dir) / "checkpoint.pt") for x in (c, alone)))
 
 
+@pytest.mark.parametrize("mode", ["first_order", "create_graph"])
+def test_three_agent_jobs_with_other_hyperparameters_pack(tmp_path, mode):
+    """The paper's rule with N = 3: θ̂ in one copy per giver, the per-row rates after the copy dim."""
+    variants = {"a": {}, "b": {"lr_actor": 1e-3, "r_max": 3.0, "epsilon_start": 0.9, "cost_coeff": 0.2}}
+    cfgs = []
+    for i, (name, kw) in enumerate(variants.items()):
+        c = _cfg(tmp_path / "packed", name, [i], 20, lookahead_mode=mode, **kw)
+        cfgs.append(
+            dataclasses.replace(c, env=EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2), eval_every=10)
+        )
+    PackedTrainer(cfgs).train()
+    for c in cfgs:
+        alone = _alone(c, tmp_path / "alone")
+        Trainer(alone).train()
+        _same_run(c, alone)
+
+
+def test_pg_jobs_with_other_hyperparameters_pack(tmp_path):
+    """The PG baseline: the trainer's SGD step, the entropy bonus and ε per row."""
+    variants = {"a": {}, "b": {"lr_actor": 1e-3, "entropy_coeff": 0.1, "epsilon_end": 0.3}}
+    cfgs = [
+        _cfg(tmp_path / "packed", n, [i, 5 + i], name="pg", **kw)
+        for i, (n, kw) in enumerate(variants.items())
+    ]
+    trainer = PackedTrainer(cfgs)
+    assert isinstance(trainer.hparams["lr_actor"], torch.Tensor) and trainer.updater is None
+    trainer.train()
+    for c in cfgs:
+        alone = _alone(c, tmp_path / "alone")
+        Trainer(alone).train()
+        _same_run(c, alone)
+
+
 def test_checkpoints_with_other_hyperparameters_resume_across_packing(tmp_path):
     """A packed job with its own rates resumes alone, and alone checkpoints resume in such a pack.
 
