@@ -23,16 +23,19 @@ def random_policy_returns(batch: int = 256) -> Iterator[tuple[object, list[float
         EscapeRoomEnv(4, 3, batch_size=(batch,)),
         IteratedPrisonersDilemmaEnv(batch_size=(batch,)),
     ]
+    from tensordict.nn import TensorDictModule
+
+    def uniform(shape: tuple[int, ...], n_actions: int) -> TensorDictModule:
+        # a TensorDictModule: rollout maps a plain function's parameter names to tensordict keys
+        return TensorDictModule(
+            lambda: torch.randint(0, n_actions, shape, generator=g),
+            in_keys=[],
+            out_keys=[("agents", "action")],
+        )
+
     for env in envs:
         n_actions = env.full_action_spec["agents", "action"].space.n
-
-        def policy(td, env=env, n_actions=n_actions):
-            td.set(
-                ("agents", "action"),
-                torch.randint(0, n_actions, (*env.batch_size, env.n_agents), generator=g),
-            )
-            return td
-
+        policy = uniform((*env.batch_size, env.n_agents), n_actions)
         td = env.rollout(env.max_steps, policy, break_when_any_done=False)
         valid = td["next", "done"].squeeze(-1).long()
         first = (valid.cumsum(-1) - valid) == 0
