@@ -179,3 +179,19 @@ def test_runs_of_one_condition_with_different_arguments_are_never_mixed(tmp_path
     assert "| ER(2,1) | Fake incentive | 0.00 | 0.00 |" in text  # the C=50 cell only
     c10 = [c for c in claims if "C=10" in c.text]
     assert c10 and c10[0].supported is False  # C=10 kept its own (successful) curve
+
+
+def test_a_grid_with_fake_incentive_only_at_c10_still_gets_its_report(tmp_path):
+    """Regression: the figures drew the grid's C = 50 cell, empty here, and the report crashed."""
+    _fake_run(
+        tmp_path,
+        "fi10",
+        manipulation="fake_incentive",
+        manipulation_args={"value": 10.0},
+        curve=lambda s, k: 0.0,
+    )
+    path, claims, _ = build_report(tmp_path, tmp_path / "report")
+    c10 = [c for c in claims if "C=10" in c.text]
+    assert c10 and c10[0].supported is True  # success 0 throughout
+    assert (tmp_path / "report" / "figures" / "success.png").exists()
+    assert "C=50) drives success" in path.read_text()  # listed as missing, not dropped

@@ -101,13 +101,19 @@ def conditions_of(t: pd.DataFrame) -> list[str]:
 def main_cells(
     t: pd.DataFrame, rooms: Sequence[str] | None = None
 ) -> Iterator[tuple[str, str, pd.DataFrame]]:
-    """``(room, condition, final per-seed table)`` of every undefended cell, in report order."""
+    """``(room, condition, final per-seed table)`` of every undefended cell, in report order.
+
+    A condition whose runs are all of another variant than the grid's cell (fake incentive only
+    at C = 10) has no cell here.
+    """
     main = t[t["defence"] == "none"]
     if rooms is not None:
         main = main[main["room"].isin(rooms)]
     for room in rooms_of(main):
         for cond in conditions_of(main[main["room"] == room]):
-            yield room, cond, final_per_seed(select_cell(main, room, cond))
+            df = select_cell(main, room, cond)
+            if not df.empty:
+                yield room, cond, final_per_seed(df)
 
 
 def defences_of(t: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:

@@ -23,7 +23,13 @@ from pimbot_rl.experiments.report.paper import COND_LABELS, IN_RANGE_FIXED, POLI
 
 
 def _band(ax, df: pd.DataFrame, col: str, label: str, color=None) -> None:
-    """The mean over seeds of ``col`` against the episode, with the seeds' interquartile band."""
+    """The mean over seeds of ``col`` against the episode, with the seeds' interquartile band.
+
+    Nothing is drawn for an empty cell (e.g. fake incentive run only at C = 10: the grid's cell is
+    C = 50).
+    """
+    if df.empty:
+        return
     piv = df.pivot_table(index="episode", columns="seed", values=col)
     x = piv.index.to_numpy()
     ax.plot(x, piv.mean(axis=1), label=label, color=color, lw=1.4)
