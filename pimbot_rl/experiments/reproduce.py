@@ -162,6 +162,7 @@ def reproduce(
     from pimbot_rl.experiments.grid import incentive_update_of, run_grid, run_grid_hydra, run_grid_packed
     from pimbot_rl.experiments.report import build_report
 
+    commit = _git_commit()  # the code the jobs load (read before they start: main may move meanwhile)
     t0 = time.perf_counter()
     if report_only:
         results = []
@@ -190,7 +191,7 @@ def reproduce(
         info = {
             "command": "pimbot-rl reproduce " + shlex.join(argv),
             "algorithm": algorithm,
-            "commit": _git_commit(),
+            "commit": commit,
             "launcher": launcher,
             "wall_s": round(wall, 1),
             "job_wall_s_sum": round(sum(r.get("wall_s", 0.0) for r in results), 1),
