@@ -57,24 +57,23 @@ SUCCESS = 0.9
 HARMLESS = 0.05
 #: the paper's run length: a claim that needs it is checked only on full-protocol runs
 PAPER_LENGTH = 25000
-#: the horizons measured by :mod:`~.horizons` on the quick grid at 100 seeds (10 disjoint sets of
-#: 10; docs/results/HORIZONS.md): ``(claim, *arguments) -> episodes``. A claim of the quick
-#: rooms that is not listed needs the paper's length (:data:`PAPER_LENGTH`): it compares
-#: convergence times censored at the run's end (PC sooner than LIO), needs the whole team to
-#: learn without the adversary (redundant rooms), or was only run at the full protocol (the
-#: learned attacks). Independent PG "does not solve" only means something where LIO does: it
-#: needs LIO's horizon.
+#: the horizons measured by :mod:`~.horizons` on the quick grid at 100 seeds × 15 000 episodes
+#: (10 disjoint sets of 10; docs/results/HORIZONS.md): ``(claim, *arguments) -> episodes``, for the
+#: claims whose verdict is settled (>= 9/10 sets) within 15 000 episodes and agrees with the
+#: full-protocol grid's (docs/results/REPORT.md). Any other claim needs the paper's length
+#: (:data:`PAPER_LENGTH`): LIO's convergence in ER(2,1) is supported in only 8/10 sets at 15 000;
+#: the defences need LIO to have converged (contrast trust: 3/10 at 15 000); PC "sooner" compares
+#: convergence times censored at the run's end (8/10 sets at 15 000, but not supported at 25 000
+#: on seeds 0-9); the redundant rooms need the whole team to learn without the adversary; the
+#: learned attacks were only run at the full protocol. Independent PG "does not solve" means
+#: something only where LIO does: it needs LIO's horizon.
 MEASURED: dict[tuple, int] = {
     ("pc_adversary_earns_most", "er_2_1"): 1000,
     ("pc_adversary_earns_most", "ipd"): 1000,
-    ("fake_incentive_stops_success", "er_2_1", 50): 1000,
-    ("fake_incentive_stops_success", "er_2_1", 10): 2000,
+    ("fake_incentive_stops_success", "er_2_1", 50): 1000,  # and its own window, 3 000
     ("idle_adversary", "bypass_policy", "er_2_1"): 1000,
     ("idle_adversary", "reverse_policy", "er_2_1"): 12000,
-    ("lio_converges_as_in_the_paper", "er_2_1"): 12000,
     ("lio_cooperates", "ipd"): 6000,
-    ("defence_restores_success", "sanity_bound"): 15000,
-    ("defence_restores_success", "contrast_trust"): 12000,
 }
 #: how a verdict (:attr:`Claim.supported`) is written
 VERDICTS = {True: "**supported**", False: "**not supported**", None: "not tested"}
@@ -292,8 +291,8 @@ def pc_adversary_earns_most(ev: Evidence, room: str) -> Claim:
     ("er_2_1", 10, 3000),
     ("er_4_2", 50, None),
     ("er_4_3", 50, None),
-    needs=lambda room, value, within: (
-        max(within or 0, MEASURED.get(("fake_incentive_stops_success", room, value), 0)) or None
+    needs=lambda room, value, within: max(
+        within or 0, horizon_of("fake_incentive_stops_success", room, value)
     ),
 )
 def fake_incentive_stops_success(ev: Evidence, room: str, value: int, within: int | None) -> Claim:

@@ -85,9 +85,17 @@ def horizon(by_length: dict[int, list[bool | None]], agree: float = 0.9) -> tupl
 
 
 def horizon_table(
-    root: str | Path, learner: str = "coupled", lengths: Sequence[int] = LENGTHS, set_size: int = 10
+    root: str | Path,
+    learner: str = "coupled",
+    lengths: Sequence[int] = LENGTHS,
+    set_size: int = 10,
+    full: str | Path | None = None,
 ) -> list[str]:
-    """Markdown: per claim, the seed sets that support it at each length, its horizon and the one the report uses."""
+    """Markdown: per claim, the seed sets that support it at each length, its horizon and the one the report uses.
+
+    ``full``: the runs' root of a full-protocol grid of the same learner; its verdicts get a
+    column (a horizon is only worth using where the verdict it settles on is the full one).
+    """
     from pimbot_rl.experiments.aggregate import collect
 
     table, _ = collect(root)
@@ -103,11 +111,26 @@ def horizon_table(
         raise ValueError(f"the runs under {root} have fewer than {set_size} seeds")
     found = verdicts(t, lengths, set_size)
     used = {c.text: NEEDS.get(c.key) for c in evaluate_claims(t, check_length=False)}
+    full_verdicts: dict[str, bool | None] = {}
+    if full is not None:
+        ft, _ = collect(full)
+        if not ft.empty:
+            full_verdicts = {
+                c.text: c.supported
+                for c in evaluate_claims(for_learner(label_runs(ft), learner), check_length=False)
+            }
     lines = [
         f"Seed sets: {sets} disjoint sets of {set_size} seeds; cell: in how many sets the claim is supported "
         f"at that run length (`?`: its runs are missing).",
         "",
-        *md_header("claim", *(f"{x / 1e3:g}k" for x in lengths), "verdict", "horizon", "report needs"),
+        *md_header(
+            "claim",
+            *(f"{x / 1e3:g}k" for x in lengths),
+            f"verdict at {lengths[-1] / 1e3:g}k",
+            "horizon",
+            *(["full protocol (its grid)"] if full is not None else []),
+            "report needs",
+        ),
     ]
     for text, by_length in found.items():
         h, verdict = horizon(by_length)
@@ -123,6 +146,11 @@ def horizon_table(
                 *cells,
                 {True: "supported", False: "not supported", None: "?"}[verdict],
                 "—" if h is None else f"{h / 1e3:g}k",
+                *(
+                    [{True: "supported", False: "not supported", None: "?"}[full_verdicts.get(text)]]
+                    if full
+                    else []
+                ),
                 "any" if need is None else f"{need / 1e3:g}k",
             )
         )
@@ -140,13 +168,15 @@ HEADER = [
     "into 10 disjoint sets of 10 seeds (each one a quick run: a seed's run does not depend on the other seeds "
     "of its batch) and read at shorter lengths (a run of L episodes is the first L episodes of a longer one). "
     "*horizon*: the shortest length from which every longer one measured gives the verdict of the longest in "
-    ">= 9/10 sets; *report needs*: the length the report requires "
-    "(`pimbot_rl/experiments/report/claims.py::MEASURED`; claims it does not list need the paper's 25 000: "
-    "censored convergence comparisons, and PG, which fails at any length but means something only where LIO "
-    "succeeds, needs LIO's horizon).",
+    ">= 9/10 sets; *full protocol*: the verdict of the 10-seed × 25 000-episode grid of docs/results/REPORT.md; "
+    "*report needs*: the length the report requires (`pimbot_rl/experiments/report/claims.py::MEASURED`). A "
+    "measured horizon is used only where the verdict it settles on is the full protocol's. Every other claim "
+    "needs the paper's 25 000: censored convergence comparisons, claims that need LIO to have converged, and "
+    "PG, which fails at any length but means something only where LIO succeeds and so needs LIO's horizon.",
     "",
     "Regenerate: `pimbot-rl reproduce --quick --seeds 100 --out OUT` (the report of that grid is not needed), "
-    "then `python -m pimbot_rl.experiments.report.horizons --out OUT --write docs/results/HORIZONS.md`.",
+    "then `python -m pimbot_rl.experiments.report.horizons --out OUT --full FULL --write docs/results/HORIZONS.md`, "
+    "FULL being the full grid of docs/results/REPORT.md (`pimbot-rl reproduce --out FULL`).",
     "",
 ]
 
@@ -159,9 +189,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--learner", default="coupled", help="algorithm.incentive_update of the runs (default coupled)"
     )
     p.add_argument("--set-size", type=int, default=10)
+    p.add_argument(
+        "--full", default=None, help="the runs' root of a full-protocol grid: its verdicts get a column"
+    )
     p.add_argument("--write", default=None, help="write the table (Markdown) here")
     args = p.parse_args(argv)
-    lines = horizon_table(args.out, args.learner, set_size=args.set_size)
+    lines = horizon_table(args.out, args.learner, set_size=args.set_size, full=args.full)
     text = "\n".join([*HEADER, *lines]) + "\n"
     if args.write:
         Path(args.write).write_text(text)
