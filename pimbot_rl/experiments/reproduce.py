@@ -22,7 +22,7 @@ from pimbot_rl.utils import git_commit
 #: horizon (docs/results/HORIZONS.md) that count reaches are checked; the others are listed as
 #: not checked here.
 QUICK = {
-    "episodes": 15000,
+    "episodes": 12000,
     "n_seeds": 10,
     "rooms": ("er_2_1", "ipd"),
     "defences": ("contrast_trust",),
@@ -86,8 +86,9 @@ def quick_protocol(seeds: int, episodes: int) -> str:
     """The one line that says what a quick run is and why its episode count is what it is."""
     rooms = " and ".join(("ER(2,1)" if r == "er_2_1" else r.upper()) for r in QUICK["rooms"])
     why = (
-        f"the paper's {PAPER_EPISODES} episodes do not fit its 5-minute budget on 2 cores, and "
-        f"{QUICK['episodes']} is the largest count that does (docs/results/HORIZONS.md)"
+        f"the paper's {PAPER_EPISODES} episodes do not fit its 5-minute budget on 2 cores (15000 took "
+        f"5.2 min); {QUICK['episodes']} fits with a margin, and every claim of these cells that settles within "
+        "15000 episodes has settled by then (docs/results/HORIZONS.md)"
         if episodes == QUICK["episodes"]
         else "an episode count set by --episodes"
     )
