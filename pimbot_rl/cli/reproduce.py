@@ -239,8 +239,8 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         print(c.line())
     if len(shown) < len(claims):
         print(
-            f"{len(claims) - len(shown)} more claim(s) need rooms this quick run does not train "
-            "(ER(4,2), ER(4,3)): `pimbot-rl reproduce` runs the full grid"
+            f"{len(claims) - len(shown)} more claim(s) need rooms or cells this quick run does not train "
+            "(`pimbot-rl reproduce` runs the full grid)"
         )
     if failed:
         print(f"{len(failed)} job(s) failed: " + ", ".join(r["job"] for r in failed), file=sys.stderr)

@@ -243,7 +243,13 @@ def reproduce(
             root, report_dir, robots_dir if robots_dir is not None else root / "robots", algorithm=algorithm
         )
     path, claims, _ = build_report(
-        root, report_dir, preamble=preamble, learner=update, extra_roots=extra_seeds, appendix=appendix
+        root,
+        report_dir,
+        preamble=preamble,
+        learner=update,
+        extra_roots=extra_seeds,
+        appendix=appendix,
+        omit_missing=quick,
     )
     if results:
         (Path(report_dir) / "jobs.json").write_text(json.dumps(results, indent=2))

@@ -96,3 +96,15 @@ def test_horizon_table_reads_disjoint_seed_sets_of_truncated_runs(tmp_path):
     assert "2 disjoint sets of 10 seeds" in lines[0]
     row = next(line for line in lines if line.startswith("| ER(2,1) (not redundant): bypass"))
     assert "| 2/2 | 2/2 | 2/2 | supported | 1k |" in row
+
+
+def test_a_quick_report_counts_the_claims_whose_runs_it_does_not_train(tmp_path):
+    _bp_grid(tmp_path, every=2500)  # 25 000 episodes: BP's claim is checked
+    full = build_report(tmp_path, tmp_path / "full")[0].read_text()
+    path, claims, _ = build_report(tmp_path, tmp_path / "quick", omit_missing=True)
+    quick = path.read_text()
+    missing = sum(c.missing_runs for c in claims)
+    assert missing > 0 and "not tested (missing runs)" in full
+    assert "not tested (missing runs)" not in quick
+    assert f"{missing} more claim(s) need rooms or cells this run does not train" in quick
+    assert "ER(2,1) (not redundant): bypass policy gives success 0 — **supported**" in quick

@@ -77,8 +77,13 @@ def _sections(
     update: str,
     extra: Sequence[tuple[str, list[Claim]]],
     h: str,
+    omit_missing: bool = False,
 ) -> tuple[list[str], list[Claim]]:
-    """The report body for the runs of one learner (``t`` is already restricted to them)."""
+    """The report body for the runs of one learner (``t`` is already restricted to them).
+
+    ``omit_missing``: list the claims whose runs the grid does not have as one count, not one
+    by one (a quick run trains some rooms only).
+    """
     tag = f" · learner `{learner_preset(update)}`"
     figs = make_figures(t, report_dir / fig_sub)
     conv_lines, conv_stats = convergence_rows(t)
@@ -89,10 +94,21 @@ def _sections(
         "the PG baseline gives no incentives and is the same for every learner.",
         "",
     ]
+    shown = [c for c in claims if not (omit_missing and c.missing_runs)]
+    omitted = (
+        [
+            "",
+            f"{len(claims) - len(shown)} more claim(s) need rooms or cells this run does not train "
+            "(`pimbot-rl reproduce` runs the full grid).",
+        ]
+        if len(shown) < len(claims)
+        else []
+    )
     lines += _section(
         f"{h} Claims{tag}",
         [
-            *[c.line() + (" (close)" if c.close else "") for c in claims],
+            *[c.line() + (" (close)" if c.close else "") for c in shown],
+            *omitted,
             "",
             f'"(close)": the statistics do not settle the claim: its paired sign test has p >= {ALPHA:g}, or its '
             "threshold lies inside the 95% CI of the IQM over seeds.",
@@ -167,6 +183,7 @@ def build_report(
     learner: str | None = None,
     extra_roots: Sequence[str | Path] = (),
     appendix: Sequence[str] = (),
+    omit_missing: bool = False,
 ) -> tuple[Path, list[Claim], list[RunRecord]]:
     """Write ``report_dir/REPORT.md`` and ``report_dir/figures/*.png`` from the runs under ``root``.
 
@@ -182,6 +199,8 @@ def build_report(
             verdicts next to its own for the claims that are close (:func:`seed_comparison`).
         appendix: more sections (Markdown lines) after the grid's, e.g. the robot room's
             (:func:`~pimbot_rl.experiments.report.robots.robot_section`).
+        omit_missing: count the claims whose runs are missing instead of listing each (the
+            quick run, which trains two rooms).
 
     Returns:
         ``(path of REPORT.md, claims, runs found)``; with several learners the claims of all.
@@ -216,7 +235,7 @@ def build_report(
                 ec, en = grid_claims(r, update)
                 extra.append((f"{en} seeds (`{_rel(r, root)}`)", ec))
             sub = "figures" if len(chosen) == 1 else f"figures/{update}"
-            body, cl = _sections(tl, report_dir, sub, update, extra, h)
+            body, cl = _sections(tl, report_dir, sub, update, extra, h, omit_missing)
             lines += body
             claims += cl
     lines += list(appendix)
