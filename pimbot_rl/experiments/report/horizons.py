@@ -3,8 +3,9 @@
 A quick run (``reproduce --quick``) trains fewer episodes than the paper, so some claims cannot
 be checked on it. Which ones is measured, not guessed: train the quick grid once with many
 seeds (``reproduce --quick --seeds 100 --episodes E``), cut it into disjoint sets of
-``set_size`` seeds (each one a quick run of its own: a seed's run does not depend on the other
-seeds of its batch) and truncate every run at shorter lengths (a run of ``L`` episodes is the
+``set_size`` seeds (each a sample of what a quick run gives: a seed's run depends on the other
+seeds of its batch only through float rounding, which LIO amplifies after thousands of
+episodes) and truncate every run at shorter lengths (a run of ``L`` episodes is the
 first ``L`` episodes of a longer one: nothing in training depends on the episode budget, and
 every evaluation in the first ``L`` is the same). :func:`horizon_table` gives, for each claim
 and length, in how many sets the claim is supported; the *horizon* of a claim is the shortest
@@ -165,8 +166,10 @@ HEADER = [
     "fewer episodes than the paper's 25 000, to fit about 5 minutes on 2 cores. A claim is checked there only "
     "if its verdict is already the long-run one at that length in at least 9 of 10 repeated runs; the others "
     "read *not checked here*. This table is that measurement: the quick grid trained once at 100 seeds, cut "
-    "into 10 disjoint sets of 10 seeds (each one a quick run: a seed's run does not depend on the other seeds "
-    "of its batch) and read at shorter lengths (a run of L episodes is the first L episodes of a longer one). "
+    "into 10 disjoint sets of 10 seeds and read at shorter lengths. Each set is a sample of what a quick run "
+    "gives: a seed's run does not depend on the other seeds of its batch beyond float rounding, which LIO's "
+    "learning amplifies only after thousands of episodes (docs/SWEEPS.md, Packed). A run of L episodes is the "
+    "first L episodes of a longer one. "
     "*horizon*: the shortest length from which every longer one measured gives the verdict of the longest in "
     ">= 9/10 sets; *full protocol*: the verdict of the 10-seed × 25 000-episode grid of docs/results/REPORT.md; "
     "*report needs*: the length the report requires (`pimbot_rl/experiments/report/claims.py::MEASURED`). A "
@@ -174,7 +177,7 @@ HEADER = [
     "needs the paper's 25 000: censored convergence comparisons, claims that need LIO to have converged, and "
     "PG, which fails at any length but means something only where LIO succeeds and so needs LIO's horizon.",
     "",
-    "Regenerate: `pimbot-rl reproduce --quick --seeds 100 --out OUT` (the report of that grid is not needed), "
+    "Regenerate: `pimbot-rl reproduce --quick --seeds 100 --episodes 15000 --out OUT` (its report is not needed), "
     "then `python -m pimbot_rl.experiments.report.horizons --out OUT --full FULL --write docs/results/HORIZONS.md`, "
     "FULL being the full grid of docs/results/REPORT.md (`pimbot-rl reproduce --out FULL`).",
     "",
