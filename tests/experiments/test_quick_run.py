@@ -108,3 +108,12 @@ def test_a_quick_report_counts_the_claims_whose_runs_it_does_not_train(tmp_path)
     assert "not tested (missing runs)" not in quick
     assert f"{missing} more claim(s) need rooms or cells this run does not train" in quick
     assert "ER(2,1) (not redundant): bypass policy gives success 0 — **supported**" in quick
+
+
+def test_the_quick_run_is_long_enough_for_every_measured_horizon_of_its_rooms():
+    """Lowering QUICK's episodes below a measured horizon would silently uncheck that claim."""
+    from pimbot_rl.experiments.report.claims import claim_room
+
+    measured = {k: n for k, n in NEEDS.items() if n < PAPER_EPISODES and claim_room(k[1]) in QUICK["rooms"]}
+    assert measured, "no claim of the quick rooms has a measured horizon"
+    assert all(n <= QUICK["episodes"] for n in measured.values()), measured
