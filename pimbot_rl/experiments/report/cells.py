@@ -98,22 +98,28 @@ def conditions_of(t: pd.DataFrame) -> list[str]:
     return [c for c in COND_LABELS if c in set(t["condition"])]
 
 
-def main_cells(
-    t: pd.DataFrame, rooms: Sequence[str] | None = None
-) -> Iterator[tuple[str, str, pd.DataFrame]]:
-    """``(room, condition, final per-seed table)`` of every undefended cell, in report order.
+def room_cells(main: pd.DataFrame, room: str) -> Iterator[tuple[str, pd.DataFrame]]:
+    """``(condition, rows)`` of every grid cell of ``room`` in the undefended runs ``main``, in report order.
 
     A condition whose runs are all of another variant than the grid's cell (fake incentive only
     at C = 10) has no cell here.
     """
+    for cond in conditions_of(main[main["room"] == room]):
+        df = select_cell(main, room, cond)
+        if not df.empty:
+            yield cond, df
+
+
+def main_cells(
+    t: pd.DataFrame, rooms: Sequence[str] | None = None
+) -> Iterator[tuple[str, str, pd.DataFrame]]:
+    """``(room, condition, final per-seed table)`` of every undefended cell, in report order (:func:`room_cells`)."""
     main = t[t["defence"] == "none"]
     if rooms is not None:
         main = main[main["room"].isin(rooms)]
     for room in rooms_of(main):
-        for cond in conditions_of(main[main["room"] == room]):
-            df = select_cell(main, room, cond)
-            if not df.empty:
-                yield room, cond, final_per_seed(df)
+        for cond, df in room_cells(main, room):
+            yield room, cond, final_per_seed(df)
 
 
 def defences_of(t: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:

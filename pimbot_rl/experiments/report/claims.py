@@ -324,9 +324,7 @@ def fake_incentive_stops_success(ev: Evidence, room: str, value: int, within: in
 IDLE_ADVERSARY = {"bypass_policy": "bypass", "reverse_policy": "reverse"}
 
 
-@claim(
-    *[(cond, room) for cond in IDLE_ADVERSARY for room in ("er_2_1", "er_4_3", "er_4_2")],
-)
+@claim(*[(cond, room) for cond in IDLE_ADVERSARY for room in ("er_2_1", "er_4_3", "er_4_2")])
 def idle_adversary(ev: Evidence, cond: str, room: str) -> Claim:
     """Without the adversary's help a room fails unless it is redundant (N - M >= 2), then it still succeeds."""
     label, name = ROOM_LABELS[room], IDLE_ADVERSARY[cond]

@@ -15,6 +15,7 @@ from pimbot_rl.experiments.report.cells import (
     conditions_of,
     defences_of,
     optimum,
+    room_cells,
     room_game,
     rooms_of,
     select_cell,
@@ -23,13 +24,7 @@ from pimbot_rl.experiments.report.paper import COND_LABELS, IN_RANGE_FIXED, POLI
 
 
 def _band(ax, df: pd.DataFrame, col: str, label: str, color=None) -> None:
-    """The mean over seeds of ``col`` against the episode, with the seeds' interquartile band.
-
-    Nothing is drawn for an empty cell (e.g. fake incentive run only at C = 10: the grid's cell is
-    C = 50).
-    """
-    if df.empty:
-        return
+    """The mean over seeds of ``col`` against the episode, with the seeds' interquartile band."""
     piv = df.pivot_table(index="episode", columns="seed", values=col)
     x = piv.index.to_numpy()
     ax.plot(x, piv.mean(axis=1), label=label, color=color, lw=1.4)
@@ -53,8 +48,8 @@ def _curves(plt, main: pd.DataFrame, rooms: list[str], metric: str, ylabel: str 
     """One panel per room, one curve per condition (``ylabel`` None: the room's success label)."""
     fig, axes = plt.subplots(1, len(rooms), figsize=(4.2 * len(rooms), 3.2), squeeze=False)
     for ax, room in zip(axes[0], rooms):
-        for cond in conditions_of(main[main["room"] == room]):
-            _band(ax, select_cell(main, room, cond), metric, COND_LABELS[cond])
+        for cond, cell in room_cells(main, room):
+            _band(ax, cell, metric, COND_LABELS[cond])
         game = room_game(main, room)
         if metric == "collective_return" and has_convergence(game):  # the optimum convergence refers to
             opt = optimum(main[main["room"] == room].iloc[0])
