@@ -234,14 +234,13 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         robots_dir=args.robots_dir,
     )
     print(f"report: {path}")
-    shown = [c for c in claims if not (args.quick and c.missing_runs)]
+    from pimbot_rl.experiments.report.claims import without_missing
+
+    shown, note = without_missing(claims) if args.quick else (claims, None)
     for c in shown:
         print(c.line())
-    if len(shown) < len(claims):
-        print(
-            f"{len(claims) - len(shown)} more claim(s) need rooms or cells this quick run does not train "
-            "(`pimbot-rl reproduce` runs the full grid)"
-        )
+    if note:
+        print(note)
     if failed:
         print(f"{len(failed)} job(s) failed: " + ", ".join(r["job"] for r in failed), file=sys.stderr)
         raise SystemExit(1)

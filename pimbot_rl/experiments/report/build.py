@@ -12,7 +12,13 @@ from pimbot_rl.experiments import stats
 from pimbot_rl.experiments.aggregate import RunRecord, collect, problems
 from pimbot_rl.experiments.convergence import THRESHOLD, WINDOW
 from pimbot_rl.experiments.report.cells import DEFENCE_ROOM, FINAL_EVALS, for_learner, label_runs, n_seeds_of
-from pimbot_rl.experiments.report.claims import ALPHA, Claim, evaluate_claims, seed_comparison
+from pimbot_rl.experiments.report.claims import (
+    ALPHA,
+    Claim,
+    evaluate_claims,
+    seed_comparison,
+    without_missing,
+)
 from pimbot_rl.experiments.report.figures import make_figures
 from pimbot_rl.experiments.report.paper import ROOM_LABELS
 from pimbot_rl.experiments.report.tables import (
@@ -94,21 +100,12 @@ def _sections(
         "the PG baseline gives no incentives and is the same for every learner.",
         "",
     ]
-    shown = [c for c in claims if not (omit_missing and c.missing_runs)]
-    omitted = (
-        [
-            "",
-            f"{len(claims) - len(shown)} more claim(s) need rooms or cells this run does not train "
-            "(`pimbot-rl reproduce` runs the full grid).",
-        ]
-        if len(shown) < len(claims)
-        else []
-    )
+    shown, note = without_missing(claims) if omit_missing else (claims, None)
     lines += _section(
         f"{h} Claims{tag}",
         [
             *[c.line() + (" (close)" if c.close else "") for c in shown],
-            *omitted,
+            *(["", note] if note else []),
             "",
             f'"(close)": the statistics do not settle the claim: its paired sign test has p >= {ALPHA:g}, or its '
             "threshold lies inside the 95% CI of the IQM over seeds.",

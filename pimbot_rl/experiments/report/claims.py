@@ -144,6 +144,22 @@ class Evidence:
         return int(d.groupby("run_dir")["episode"].max().min()) if "run_dir" in d else int(d["episode"].max())
 
 
+def without_missing(claims: Sequence[Claim]) -> tuple[list[Claim], str | None]:
+    """The claims that have their runs, and one line counting the others (None if there are none).
+
+    A quick run trains two rooms: the report and the console count the claims of the others
+    instead of listing each.
+    """
+    shown = [c for c in claims if not c.missing_runs]
+    n = len(claims) - len(shown)
+    note = (
+        f"{n} more claim(s) need rooms or cells this run does not train (`pimbot-rl reproduce` runs the full grid)"
+        if n
+        else None
+    )
+    return shown, note
+
+
 def untested(text: str, *cells: str) -> Claim:
     """A claim whose runs are missing from this grid: listed, not silently dropped."""
     return Claim(text, None, f"no complete run of {', '.join(cells)} in this grid")
