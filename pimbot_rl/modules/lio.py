@@ -39,6 +39,24 @@ from pimbot_rl.rng import sample_categorical
 from pimbot_rl.transforms.act import ActPipeline
 
 
+def keep_and_floor(
+    epsilon: float | torch.Tensor, n_actions: int, dtype: torch.dtype
+) -> tuple[float, float] | tuple[torch.Tensor, torch.Tensor]:
+    """``(1 - ε, ε/|A|)`` of the ε-mixture.
+
+    Floats for a number ε. For one ε per row (a tensor) they are computed in double and then
+    rounded to ``dtype``: the arithmetic a float ε gets (:mod:`pimbot_rl.modules.rows`).
+
+    Examples:
+        >>> keep_and_floor(0.5, 4, torch.float32)
+        (0.5, 0.125)
+    """
+    if isinstance(epsilon, torch.Tensor):
+        e = epsilon.to(torch.float64)
+        return (1.0 - e).to(dtype), (e / n_actions).to(dtype)
+    return 1.0 - float(epsilon), float(epsilon) / n_actions
+
+
 def mixture_probs(logits: torch.Tensor, epsilon: torch.Tensor | float) -> torch.Tensor:
     """``(1 - ε)·softmax(logits) + ε/|A|`` over the last dim."""
     n_actions = logits.shape[-1]
@@ -213,16 +231,16 @@ class PolicyNet(_AgentNet):
         # d log p_a / d logits = (1-ε)·s_a·(onehot(a) - s) / p_a
         # (with ε = 0 the factor is exactly 1, also where s_a underflows to 0)
         if isinstance(eps, torch.Tensor) and eps.dim() > 0:
-            # one ε per row: per (row, agent) block, the float arithmetic of one ε (in double, then rounded)
+            # one ε per (row, agent) block
             e = eps.to(device=s_a.device, dtype=torch.float64).reshape(-1).repeat_interleave(self.n_agents)
             e = e.view(-1, 1, 1)
-            keep, floor = (1.0 - e).to(s_a.dtype), (e / self.n_actions).to(s_a.dtype)
+            keep, floor = keep_and_floor(e, self.n_actions, s_a.dtype)
             p_a = keep * s_a + floor
             factor = torch.where(e == 0, 1.0, keep * s_a / p_a)
         else:
-            eps = float(eps)
-            p_a = (1.0 - eps) * s_a + eps / self.n_actions
-            factor = 1.0 if eps == 0 else (1.0 - eps) * s_a / p_a
+            keep, floor = keep_and_floor(eps, self.n_actions, s_a.dtype)
+            p_a = keep * s_a + floor
+            factor = 1.0 if float(eps) == 0 else keep * s_a / p_a
         delta = (torch.zeros_like(soft).scatter_(-1, a, 1.0) - soft) * factor
         feats: list[tuple[torch.Tensor, torch.Tensor]] = []
         for l in range(last, -1, -1):
@@ -244,10 +262,7 @@ class PolicyNet(_AgentNet):
         """
         mlp = _prepared(self, params)
         if isinstance(epsilon, torch.Tensor) and epsilon.dim() > 0:
-            # per row, the arithmetic of a float ε: 1 - ε and ε/|A| in double, then rounded
-            e = epsilon.to(torch.float64)
-            dtype = mlp.weights[0].dtype
-            keep_rows, floor_rows = (1.0 - e).to(dtype), (e / self.n_actions).to(dtype)
+            keep_rows, floor_rows = keep_and_floor(epsilon, self.n_actions, mlp.weights[0].dtype)
 
             def probs_rows(obs: torch.Tensor) -> torch.Tensor:
                 out = torch.softmax(mlp(obs), dim=-1)
@@ -255,7 +270,7 @@ class PolicyNet(_AgentNet):
                 return out.mul_(keep).add_(floor)
 
             return probs_rows
-        keep, floor = 1.0 - float(epsilon), float(epsilon) / self.n_actions
+        keep, floor = keep_and_floor(epsilon, self.n_actions, mlp.weights[0].dtype)
 
         def probs(obs: torch.Tensor) -> torch.Tensor:
             return torch.softmax(mlp(obs), dim=-1).mul_(keep).add_(floor)
