@@ -55,6 +55,39 @@ def _valid(batch: TensorDictBase, shape: torch.Size) -> torch.Tensor:
     return valid.reshape(shape).bool()
 
 
+class _OnlineStatsDefence(AgentTransform):
+    """A receiver-side defence that learns online statistics of what it receives.
+
+    Its statistics (the buffers named in ``stats``) start empty and take their shape from the
+    first batch, or from a loaded state: :meth:`_load_from_state_dict` resizes them to the saved
+    run's before loading. Subclasses validate their own settings and call :meth:`_keep_settings`.
+    """
+
+    stage = "learn"
+    adversarial = False
+    #: the names of the statistics' buffers
+    stats: tuple[str, ...] = ()
+
+    def _keep_settings(self, n_actions: int, n_param_dims: int, receivers: Sequence[int] | None) -> None:
+        """Store the settings every such defence has and register its empty statistics."""
+        self.n_actions, self.n_param_dims = int(n_actions), int(n_param_dims)
+        self.receivers = None if receivers is None else [int(r) for r in receivers]
+        for name in self.stats:
+            self.register_buffer(name, torch.zeros(0))
+
+    # Resizing the statistics happens in the per-module hook (not a ``load_state_dict``
+    # override) so that loading also works when the defence sits inside a parent module.
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
+        for name in self.stats:  # the statistics' shapes are those of the saved run
+            if prefix + name in state_dict:
+                setattr(self, name, torch.zeros_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+
+
 class IncentiveSanityBound(AgentTransform):
     """Clip (or discard) received incentives outside what a legitimate LIO sender can emit.
 
@@ -133,7 +166,7 @@ class IncentiveSanityBound(AgentTransform):
         return {"low": self.low, "high": self.high, "mode": self.mode, "receivers": self.receivers}
 
 
-class ActionContrastTrust(AgentTransform):
+class ActionContrastTrust(_OnlineStatsDefence):
     r"""Keep only the part of each sender's incentive that depends on the receiver's action.
 
     An incentive is meant to make the receiver prefer some actions over others. For every
@@ -179,9 +212,8 @@ class ActionContrastTrust(AgentTransform):
         0.0
     """
 
-    stage = "learn"
-    adversarial = False
     read_keys = ()
+    stats = _STATS
 
     def __init__(
         self,
@@ -205,12 +237,8 @@ class ActionContrastTrust(AgentTransform):
             raise ValueError(f"n_actions must be >= 2, got {n_actions}")
         self.rate, self.r_low, self.r_high = float(rate), float(r_low), float(r_high)
         self.warmup = int(warmup)
-        self.n_actions = int(n_actions)
-        self.n_param_dims = int(n_param_dims)
-        self.receivers = None if receivers is None else [int(r) for r in receivers]
         # mean / var / action_count: [*P, N(i), N(j), A]; count: [*P, N(i), N(j)] observed steps
-        for name in _STATS:
-            self.register_buffer(name, torch.zeros(0))
+        self._keep_settings(n_actions, n_param_dims, receivers)
 
     # ------------------------------------------------------------ statistics
     def _init_stats(self, param_shape: torch.Size, n: int, device) -> None:
@@ -286,8 +314,6 @@ class ActionContrastTrust(AgentTransform):
         protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
         return torch.where(protect, w.reshape(shape) * (value - b.reshape(shape)), value)
 
-    # Resizing the statistics happens in the per-module hook (not a ``load_state_dict``
-    # override) so that loading also works when the defence sits inside a parent module.
     def _load_from_state_dict(
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
     ):
@@ -298,9 +324,6 @@ class ActionContrastTrust(AgentTransform):
             state_dict[prefix + "action_count"] = (
                 count.unsqueeze(-1).expand(mean.shape).clone() if mean.numel() else torch.zeros(0)
             )
-        for name in _STATS:
-            if prefix + name in state_dict:
-                setattr(self, name, torch.zeros_like(state_dict[prefix + name]))
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -339,7 +362,7 @@ def _team_return_to_go(
     return out
 
 
-class OutcomeTrust(AgentTransform):
+class OutcomeTrust(_OnlineStatsDefence):
     r"""Discount a sender whose gifts pay the receiver for actions after which the team does worse.
 
     A benign LIO sender pays receiver j for the actions that raise *its own* return; in a team
@@ -398,8 +421,7 @@ class OutcomeTrust(AgentTransform):
         [[1.0, 0.0], [1.0, 1.0]]
     """
 
-    stage = "learn"
-    adversarial = False
+    stats = _OUTCOME_STATS
 
     def __init__(
         self,
@@ -429,11 +451,8 @@ class OutcomeTrust(AgentTransform):
             raise ValueError(f"n_actions must be >= 2, got {n_actions}")
         self.rate, self.tolerance, self.cutoff = float(rate), float(tolerance), float(cutoff)
         self.warmup, self.gamma, self.r_max = int(warmup), float(gamma), float(r_max)
-        self.n_actions, self.n_param_dims = int(n_actions), int(n_param_dims)
-        self.receivers = None if receivers is None else [int(r) for r in receivers]
         # gift: [*P, N(i), N(j), A]; value / action_count: [*P, N(j), A]; count: [*P, N(j)]
-        for name in _OUTCOME_STATS:
-            self.register_buffer(name, torch.zeros(0))
+        self._keep_settings(n_actions, n_param_dims, receivers)
 
     # ------------------------------------------------------------ statistics
     def update(self, batch: TensorDictBase) -> None:
@@ -502,16 +521,6 @@ class OutcomeTrust(AgentTransform):
         shape = (*([1] * lead), *w.shape[:p], *([1] * n_mid), value.shape[-2], value.shape[-1])
         protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
         return torch.where(protect, w.reshape(shape).to(value.dtype) * value, value)
-
-    def _load_from_state_dict(
-        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-    ):
-        for name in _OUTCOME_STATS:  # the statistics' shapes are those of the saved run
-            if prefix + name in state_dict:
-                setattr(self, name, torch.zeros_like(state_dict[prefix + name]))
-        super()._load_from_state_dict(
-            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-        )
 
     def _repr_params(self):
         return {
