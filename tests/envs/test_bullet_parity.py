@@ -25,6 +25,8 @@ BulletEscapeRoomEnv = pytest.importorskip("pimbot_rl.envs.bullet").BulletEscapeR
 
 ROOMS = [(2, 1), (3, 2), (4, 2), (4, 3)]
 LAYOUTS = ["lanes", "triangle"]
+#: the presets held to parity: the default and the fastest
+PHYSICS = ["fast", "lite"]
 OUTCOME = (keys.POSITION, keys.REWARD, keys.TERMINATED, keys.DONE, keys.DOOR_OPEN)
 
 
@@ -50,18 +52,19 @@ def _disturbed(env, nxt) -> torch.Tensor:
     return collided.any(-1) | blocked.any(-1)
 
 
+@pytest.mark.parametrize("physics", PHYSICS)
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("n, m", ROOMS)
-def test_every_joint_action_from_the_start(n, m, layout):
+def test_every_joint_action_from_the_start(n, m, layout, physics):
     actions = torch.tensor(list(itertools.product(range(3), repeat=n)))
     batch = (len(actions),)
-    robots = BulletEscapeRoomEnv(n, m, batch_size=batch, layout=layout)
+    robots = BulletEscapeRoomEnv(n, m, batch_size=batch, layout=layout, physics=physics)
     abstract = EscapeRoomEnv(n, m, batch_size=batch)
     got = _step(robots, robots.reset(), actions)
     want = _step(abstract, abstract.reset(), actions)
     same, disturbed = _same_outcome(got, want), _disturbed(robots, got)
     print(
-        f"\nparity ER({n},{m}) {layout}, every joint action from the start: "
+        f"\nparity ER({n},{m}) {layout} {physics}, every joint action from the start: "
         f"{int(same.sum())}/{len(actions)} equal; {int(disturbed.sum())} with a collision or "
         f"block, {int((disturbed & ~same).sum())} of them changed the outcome"
     )
@@ -70,11 +73,12 @@ def test_every_joint_action_from_the_start(n, m, layout):
         assert same.all() and not disturbed.any()
 
 
+@pytest.mark.parametrize("physics", PHYSICS)
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("n, m", ROOMS)
-def test_random_action_sequences_from_random_starts(n, m, layout):
+def test_random_action_sequences_from_random_starts(n, m, layout, physics):
     n_rooms, n_steps = 16, 5
-    robots = BulletEscapeRoomEnv(n, m, randomize=True, batch_size=(n_rooms,), layout=layout)
+    robots = BulletEscapeRoomEnv(n, m, randomize=True, batch_size=(n_rooms,), layout=layout, physics=physics)
     abstract = EscapeRoomEnv(n, m, randomize=True, batch_size=(n_rooms,))
     robots.set_seed(3)
     abstract.set_seed(3)
@@ -93,7 +97,7 @@ def test_random_action_sequences_from_random_starts(n, m, layout):
         changed += int((in_sync & disturbed & ~same).sum())
         in_sync &= same
     print(
-        f"\nparity ER({n},{m}) {layout}, {n_rooms} random {n_steps}-step sequences: "
+        f"\nparity ER({n},{m}) {layout} {physics}, {n_rooms} random {n_steps}-step sequences: "
         f"{compared} room-steps compared, {disturbed_steps} with a collision or block, "
         f"{changed} of them changed the outcome; {int(in_sync.sum())}/{n_rooms} rooms in sync"
     )

@@ -48,6 +48,7 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "solver_iterations": 10,
         "stop_idle_rooms": False,
         "eager_visuals": True,
+        "collision_filter": False,
     },
     "fast": {
         "time_step": 1.0 / 15.0,
@@ -55,6 +56,15 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "solver_iterations": 10,
         "stop_idle_rooms": True,
         "eager_visuals": False,
+        "collision_filter": False,
+    },
+    "lite": {
+        "time_step": 1.0 / 12.0,
+        "control_substeps": 1,
+        "solver_iterations": 10,
+        "stop_idle_rooms": True,
+        "eager_visuals": False,
+        "collision_filter": True,
     },
 }
 
@@ -145,6 +155,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         settle_time: float = 0.1,
         wheel_torque: float = 0.3,
         solver_iterations: int | None = None,
+        collision_filter: bool | None = None,
     ) -> None:
         super().__init__(n_agents, min_at_lever, max_steps, randomize)
         if physics not in PHYSICS_PRESETS:
@@ -155,6 +166,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         solver_iterations = preset["solver_iterations"] if solver_iterations is None else solver_iterations
         stop_idle_rooms = preset["stop_idle_rooms"] if stop_idle_rooms is None else stop_idle_rooms
         eager_visuals = preset["eager_visuals"] if eager_visuals is None else eager_visuals
+        collision_filter = preset["collision_filter"] if collision_filter is None else collision_filter
         positive = {
             "zone_spacing": zone_spacing,
             "time_step": time_step,
@@ -182,7 +194,12 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         self.physics = physics
         self.time_step = float(time_step)
         self.control_substeps = _check_int("control_substeps", control_substeps, 1)
-        for name, flag in (("stop_idle_rooms", stop_idle_rooms), ("eager_visuals", eager_visuals)):
+        flags = {
+            "stop_idle_rooms": stop_idle_rooms,
+            "eager_visuals": eager_visuals,
+            "collision_filter": collision_filter,
+        }
+        for name, flag in flags.items():
             if not isinstance(flag, bool):
                 raise ValueError(f"{name} must be a bool, got {flag!r}")
         self.stop_idle_rooms = stop_idle_rooms
@@ -212,6 +229,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
             solver_iterations=self.solver_iterations,
             wheel_torque=self.wheel_torque,
             eager_visuals=eager_visuals,
+            collision_filter=collision_filter,
         )
 
     # ------------------------------------------------------------- GameCore

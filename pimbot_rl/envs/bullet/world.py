@@ -45,6 +45,9 @@ _ROOM_GAP = 0.3
 _ZONE_COLOURS = ((0.85, 0.25, 0.2, 1.0), (0.55, 0.6, 0.7, 1.0), (0.2, 0.7, 0.3, 1.0))
 _DOOR_CLOSED = (0.6, 0.15, 0.1, 1.0)
 _DOOR_OPEN = (0.3, 0.95, 0.4, 1.0)
+# collision groups of ``collision_filter``: wheels and casters touch only the floor, the
+# chassis only the walls and the other robots' chassis
+_CHASSIS, _WALLS, _FLOOR, _WHEELS = 1, 2, 4, 8
 
 
 class BulletWorld:
@@ -83,7 +86,9 @@ class BulletWorld:
         solver_iterations: int,
         wheel_torque: float,
         eager_visuals: bool = True,
+        collision_filter: bool = False,
     ) -> None:
+        self.collision_filter = collision_filter
         self.n_agents = n_agents
         self.layout = layout
         self.time_step = time_step
@@ -125,7 +130,7 @@ class BulletWorld:
         self.origin = np.stack([idx % n_cols, idx // n_cols], -1) * pitch  # [B, 2]
 
         floor = c.createCollisionShape(pybullet.GEOM_PLANE)
-        c.createMultiBody(0, floor, -1, [0, 0, 0])
+        floor_body = c.createMultiBody(0, floor, -1, [0, 0, 0])
         t, h = WALL_THICKNESS, _WALL_HEIGHT
         wall_half = [[hx + 2 * t, t, h / 2], [hx + 2 * t, t, h / 2], [t, hy, h / 2], [t, hy, h / 2]]
         wall_pos = [
@@ -145,8 +150,9 @@ class BulletWorld:
         self._door_shown = np.zeros(n_rooms, dtype=bool)
         self._door_open = np.zeros(n_rooms, dtype=bool)
         visuals = self._visual_shapes() if self.eager_visuals else None
+        walls = []
         for b in range(n_rooms):
-            c.createMultiBody(0, wall_col, wall_vis, [*self.origin[b], 0])
+            walls.append(c.createMultiBody(0, wall_col, wall_vis, [*self.origin[b], 0]))
             if visuals is not None:  # (v0's order of the bodies: a room's walls, then its visuals)
                 self._room_visuals(b, visuals)
 
@@ -194,7 +200,23 @@ class BulletWorld:
                 sleepThreshold=_SLEEP_THRESHOLD,
                 activationState=pybullet.ACTIVATION_STATE_ENABLE_SLEEPING,
             )
-        self._links = list(range(-1, c.getNumJoints(self.robot_ids[0])))
+        # (link, group, mask) of a robot's colliders when it takes part in the simulation:
+        # Bullet's defaults for a dynamic body (group 1, colliding with everything), or the
+        # filter's groups.
+        links = range(-1, c.getNumJoints(self.robot_ids[0]))
+        if self.collision_filter:
+            self._link_filters = [
+                (link, *((_CHASSIS, _CHASSIS | _WALLS) if link == -1 else (_WHEELS, _FLOOR)))
+                for link in links
+            ]
+            c.setCollisionFilterGroupMask(floor_body, -1, _FLOOR, _WHEELS)
+            for body in walls:
+                c.setCollisionFilterGroupMask(body, -1, _WALLS, _CHASSIS)
+            for body in self.robot_ids:
+                for link, group, mask in self._link_filters:
+                    c.setCollisionFilterGroupMask(body, link, group, mask)
+        else:
+            self._link_filters = [(link, 1, -1) for link in links]
         self.frozen = np.zeros(n_rooms, dtype=bool)
 
     def _visual_shapes(self) -> tuple[int, list[int], int]:
@@ -287,7 +309,7 @@ class BulletWorld:
         for b in rooms.tolist():
             for body in self.robot_ids[b * self.n_agents : (b + 1) * self.n_agents]:
                 self._change_dynamics(body, -1, activationState=state)
-        self._set_collisions(rooms, 0, 0)
+        self._set_collisions(rooms, 0)
         self.frozen[rooms] = True
 
     def thaw(self, rooms: np.ndarray) -> None:
@@ -295,8 +317,7 @@ class BulletWorld:
         rooms = rooms[self.frozen[rooms]]
         if not len(rooms):
             return
-        # Bullet's defaults for a dynamic body: group 1 (DefaultFilter), colliding with everything
-        self._set_collisions(rooms, 1, -1)
+        self._set_collisions(rooms, None)
         # (re-added colliders would wake their body: it goes back to sleep until it drives)
         state = pybullet.ACTIVATION_STATE_ENABLE_WAKEUP | pybullet.ACTIVATION_STATE_SLEEP
         for b in rooms.tolist():
@@ -304,12 +325,16 @@ class BulletWorld:
                 self._change_dynamics(body, -1, activationState=state)
         self.frozen[rooms] = False
 
-    def _set_collisions(self, rooms: np.ndarray, group: int, mask: int) -> None:
+    def _set_collisions(self, rooms: np.ndarray, off: int | None) -> None:
+        """Give the robots of ``rooms`` their links' own groups and masks (``off=None``), or group and mask ``off``."""
         n, set_mask = self.n_agents, self.client.setCollisionFilterGroupMask
         for b in rooms.tolist():
             for body in self.robot_ids[b * n : (b + 1) * n]:
-                for link in self._links:
-                    set_mask(body, link, group, mask)
+                for link, group, mask in self._link_filters:
+                    if off is None:
+                        set_mask(body, link, group, mask)
+                    else:
+                        set_mask(body, link, off, off)
 
     def read_poses(self, bodies: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """World ``xy`` ``[R, 2]`` and ``yaw`` ``[R]`` of ``bodies`` (default: every robot, R = rooms x N)."""
