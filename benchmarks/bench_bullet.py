@@ -1,7 +1,8 @@
 """Speed and accuracy of the pybullet Escape Room, before and after, in one run.
 
 Every ``--physics`` setting is a preset of :data:`~pimbot_rl.envs.bullet.core.PHYSICS_PRESETS`
-(``v0``: the robot room as first released; ``fast``: the default) with optional overrides,
+(``v0``: the robot room as first released; ``fast``: the default; ``lite``: fast with the
+collision filter, sphere wheels and 12 Hz) with optional overrides,
 ``NAME[,option=value...]``, e.g. ``fast,control_substeps=1``. The first setting is the
 reference the others are compared with.
 
@@ -32,6 +33,7 @@ Accuracy (``--accuracy``)
 Usage::
 
     python benchmarks/bench_bullet.py                      # v0 vs fast, ER(2,1) and ER(4,2), B = 1, 8
+    python benchmarks/bench_bullet.py --physics v0 fast lite --accuracy
     python benchmarks/bench_bullet.py --accuracy --physics v0 fast "fast,control_substeps=1"
     python benchmarks/bench_bullet.py --rooms 4,3 --batch-sizes 1 --layout triangle
     PYTHONPATH=OLD_CHECKOUT python benchmarks/bench_bullet.py --physics default   # an older version

@@ -308,6 +308,36 @@ def test_physics_presets_set_the_options_and_explicit_options_win():
         BulletEscapeRoomCore(2, 1, stop_idle_rooms=1)
 
 
+def test_lite_preset_filters_collisions_and_uses_sphere_wheels():
+    from pimbot_rl.envs.bullet.core import PHYSICS_PRESETS
+
+    lite = BulletEscapeRoomCore(2, 1, physics="lite")
+    assert lite.time_step == PHYSICS_PRESETS["lite"]["time_step"] == 1 / 12 and lite.stop_idle_rooms
+    assert lite.world.collision_filter and lite.world.wheel_shape == "sphere"
+    for name in ("v0", "fast"):  # the older presets keep Bullet's default robot and groups
+        core = BulletEscapeRoomCore(2, 1, physics=name)
+        assert not core.world.collision_filter and core.world.wheel_shape == "cylinder"
+    state = lite.reset(None, None, CPU, None, torch.Size([2]))
+    c, body = lite.world.client, lite.world.robot_ids[0]
+    shapes = {j: c.getCollisionShapeData(body, j)[0][2] for j in lite.world.wheels}
+    assert set(shapes.values()) == {c.GEOM_SPHERE}
+    state, out = lite.step(state, torch.tensor([[0, 2], [1, 1]]), torch.zeros(2, 2, 2))
+    assert state["position"].tolist() == [[0, 2], [1, 1]] and not out.extras[keys.BLOCKED].any()
+    # a frozen room gets its filter groups back when thawed, and drives as before
+    state, out = lite.step(state, torch.tensor([[0, 2], [0, 2]]), torch.zeros(2, 2, 2))
+    assert lite.world.frozen.tolist() == [True, False]
+    state, out = lite.step(state, torch.tensor([[1, 1], [0, 2]]), torch.zeros(2, 2, 2))
+    assert state["position"].tolist() == [[1, 1], [0, 2]] and not out.extras[keys.BLOCKED].any()
+    with pytest.raises(ValueError, match="wheel_shape must be one of"):
+        BulletEscapeRoomCore(2, 1, physics="lite", wheel_shape="box")
+    with pytest.raises(ValueError, match="needs collision_filter=True"):
+        BulletEscapeRoomCore(2, 1, wheel_shape="sphere")
+    with pytest.raises(ValueError, match="collision_filter must be a bool"):
+        BulletEscapeRoomCore(2, 1, collision_filter=1)
+    env = BulletEscapeRoomEnv(2, 1, physics="lite")  # (what env.options.physics=lite passes)
+    assert env.core.physics == "lite"
+
+
 def test_a_room_stops_on_its_own_and_does_not_wait_for_the_batch():
     # room 0: one short move; room 1: a long one (lever -> door); room 2: nobody moves
     core = BulletEscapeRoomCore(2, 1)

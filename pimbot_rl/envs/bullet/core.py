@@ -39,8 +39,13 @@ _RULES_STATE = ("position", "total_given", "t")
 #: them). ``"v0"`` is the robot room as first released (physics and control at 20 Hz, every
 #: room of a batch driven until the whole batch has settled); ``"fast"`` (the default) steps
 #: physics and control at 15 Hz, ends and freezes every room on its own, and creates the zone
-#: and door visuals only for rendering. ``benchmarks/bench_bullet.py --accuracy`` measures
-#: both, and what each difference costs in accuracy (docs/results/ROBOTS.md).
+#: and door visuals only for rendering. ``"lite"`` is ``fast`` with a cheaper contact model and
+#: 12 Hz: wheels and casters collide only with the floor and the chassis only with the walls
+#: and the other robots (``collision_filter``), and the wheels touch the floor through sphere
+#: collision shapes of the wheel radius (``wheel_shape``); ~1.3x less CPU time than ``fast``,
+#: no outcome of the lanes layout changed, but a robot's energy differs from v0's by ~23 %
+#: (median; fast: ~7 %). ``benchmarks/bench_bullet.py --accuracy`` measures them, and what
+#: each difference costs in accuracy (docs/results/ROBOTS.md).
 PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
     "v0": {
         "time_step": 1.0 / 20.0,
@@ -49,6 +54,7 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "stop_idle_rooms": False,
         "eager_visuals": True,
         "collision_filter": False,
+        "wheel_shape": "cylinder",
     },
     "fast": {
         "time_step": 1.0 / 15.0,
@@ -57,6 +63,7 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "stop_idle_rooms": True,
         "eager_visuals": False,
         "collision_filter": False,
+        "wheel_shape": "cylinder",
     },
     "lite": {
         "time_step": 1.0 / 12.0,
@@ -65,6 +72,7 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "stop_idle_rooms": True,
         "eager_visuals": False,
         "collision_filter": True,
+        "wheel_shape": "sphere",
     },
 }
 
@@ -91,8 +99,10 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         layout: ``"lanes"`` (default, collision-free) or ``"triangle"`` (crossing paths).
         zone_spacing: distance between neighbouring zone centres (m, > 0.4).
         slot_spacing: distance between the slots of two robots in a zone (m).
-        physics: the preset (:data:`PHYSICS_PRESETS`, ``"fast"`` or ``"v0"``) that gives the
-            five options below their values when they are ``None``.
+        physics: the preset (:data:`PHYSICS_PRESETS`: ``"fast"``, ``"v0"`` or ``"lite"``) that
+            gives ``time_step``, ``control_substeps``, ``stop_idle_rooms``, ``eager_visuals``,
+            ``solver_iterations``, ``collision_filter`` and ``wheel_shape`` their values when
+            they are ``None``.
         time_step: physics time step (s). ``fast``'s 1/15 s changes no outcome of the lanes
             layout and moves a robot's final position by ~1 cm (median) against v0's 1/20 s;
             1/10 s changes lanes outcomes (a robot can leave its lane). Parked robots sleep, so
@@ -116,6 +126,13 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         settle_time: an arrived robot brakes this long before it is parked (s).
         wheel_torque: torque limit of the wheel motors (N m; the URDF's effort limit).
         solver_iterations: pybullet constraint-solver iterations.
+        collision_filter: collision groups that let the wheels and casters touch only the
+            floor and the chassis only the walls and the other robots' chassis (the pairs
+            Bullet would otherwise test and find empty, or barely touching); changes the
+            contact order, so the results differ a little from the unfiltered world's.
+        wheel_shape: ``"cylinder"`` (the URDF's) or ``"sphere"``: the wheels' collision shapes
+            become spheres of the wheel radius (one contact point on the floor instead of a
+            line; needs ``collision_filter``, as the sphere sticks out of the chassis).
 
     Time limits (``max_drive_time``, ``stall_time``, ``settle_time``) are counted in control
     ticks, rounded.
@@ -156,6 +173,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         wheel_torque: float = 0.3,
         solver_iterations: int | None = None,
         collision_filter: bool | None = None,
+        wheel_shape: str | None = None,
     ) -> None:
         super().__init__(n_agents, min_at_lever, max_steps, randomize)
         if physics not in PHYSICS_PRESETS:
@@ -167,6 +185,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         stop_idle_rooms = preset["stop_idle_rooms"] if stop_idle_rooms is None else stop_idle_rooms
         eager_visuals = preset["eager_visuals"] if eager_visuals is None else eager_visuals
         collision_filter = preset["collision_filter"] if collision_filter is None else collision_filter
+        wheel_shape = preset["wheel_shape"] if wheel_shape is None else wheel_shape
         positive = {
             "zone_spacing": zone_spacing,
             "time_step": time_step,
@@ -230,6 +249,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
             wheel_torque=self.wheel_torque,
             eager_visuals=eager_visuals,
             collision_filter=collision_filter,
+            wheel_shape=wheel_shape,
         )
 
     # ------------------------------------------------------------- GameCore

@@ -16,6 +16,14 @@ Physics
     robots are all asleep can be *frozen* (:meth:`BulletWorld.freeze`: its robots stop taking
     part in collision detection) and costs nothing more until it is thawed.
 
+Collision filter (``collision_filter``, the ``lite`` preset)
+    By default every link of every robot (chassis, two wheels, two casters) is paired with the
+    floor and with the room's walls. With the filter, the wheels and casters collide only with
+    the floor and the chassis only with the walls and the other robots' chassis; with
+    ``wheel_shape="sphere"`` the wheels' collision shapes are spheres of the wheel radius
+    (which roll on the flat floor like the cylinders, and would stick out of the chassis
+    sideways without the filter).
+
 Visuals
     The floor tiles, zones and door panels have no collision shape, but every body costs the
     physics step ~0.35 us per tick; with ``eager_visuals=False`` they are created on the first
@@ -24,7 +32,10 @@ Visuals
 
 from __future__ import annotations
 
+import functools
 import math
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -45,9 +56,28 @@ _ROOM_GAP = 0.3
 _ZONE_COLOURS = ((0.85, 0.25, 0.2, 1.0), (0.55, 0.6, 0.7, 1.0), (0.2, 0.7, 0.3, 1.0))
 _DOOR_CLOSED = (0.6, 0.15, 0.1, 1.0)
 _DOOR_OPEN = (0.3, 0.95, 0.4, 1.0)
+#: the wheels' collision shapes ``wheel_shape`` can give (the visuals stay cylinders)
+WHEEL_SHAPES = ("cylinder", "sphere")
 # collision groups of ``collision_filter``: wheels and casters touch only the floor, the
 # chassis only the walls and the other robots' chassis
 _CHASSIS, _WALLS, _FLOOR, _WHEELS = 1, 2, 4, 8
+
+
+@functools.cache
+def _sphere_wheel_urdf() -> Path:
+    """The robot URDF with sphere collision shapes of the same radius for the two wheels.
+
+    Written once per process into a new temporary directory (pybullet loads URDFs from files
+    only); everything but the wheels' ``<collision>`` geometry is the shipped file's.
+    """
+    text = robot_urdf_path().read_text()
+    wheel = '<collision>\n      <geometry><cylinder radius="0.033" length="0.018"/></geometry>'
+    if text.count(wheel) != 2:
+        raise RuntimeError("the robot URDF's wheel collision shapes are not the expected cylinders")
+    text = text.replace(wheel, f'<collision>\n      <geometry><sphere radius="{WHEEL_RADIUS}"/></geometry>')
+    path = Path(tempfile.mkdtemp(prefix="pimbot_rl-")) / "diffbot_sphere_wheels.urdf"
+    path.write_text(text)
+    return path
 
 
 class BulletWorld:
@@ -67,6 +97,10 @@ class BulletWorld:
         wheel_torque: torque limit of the wheel motors (N m).
         eager_visuals: create the floor, zone and door bodies at :meth:`build` (``True``) or
             on the first :meth:`render` (``False``).
+        collision_filter: wheels and casters collide only with the floor, the chassis only
+            with the walls and the other robots (module docstring).
+        wheel_shape: the wheels' collision shapes, ``"cylinder"`` (the URDF's) or
+            ``"sphere"`` (needs ``collision_filter``).
 
     Attributes:
         client: the pybullet client, or ``None`` before :meth:`build` and after :meth:`close`.
@@ -87,8 +121,15 @@ class BulletWorld:
         wheel_torque: float,
         eager_visuals: bool = True,
         collision_filter: bool = False,
+        wheel_shape: str = "cylinder",
     ) -> None:
+        if wheel_shape not in WHEEL_SHAPES:
+            raise ValueError(f"wheel_shape must be one of {list(WHEEL_SHAPES)}, got {wheel_shape!r}")
+        if wheel_shape != "cylinder" and not collision_filter:
+            # a sphere wheel sticks out of the chassis sideways: it may only touch the floor
+            raise ValueError("wheel_shape='sphere' needs collision_filter=True")
         self.collision_filter = collision_filter
+        self.wheel_shape = wheel_shape
         self.n_agents = n_agents
         self.layout = layout
         self.time_step = time_step
@@ -156,7 +197,7 @@ class BulletWorld:
             if visuals is not None:  # (v0's order of the bodies: a room's walls, then its visuals)
                 self._room_visuals(b, visuals)
 
-        urdf = str(robot_urdf_path())
+        urdf = str(robot_urdf_path() if self.wheel_shape == "cylinder" else _sphere_wheel_urdf())
         # Load every robot at its own start slot: robots loaded on top of each other would
         # leave contact manifolds behind that perturb the first steps after the teleport.
         orn = pybullet.getQuaternionFromEuler([0, 0, lay.spawn_yaw])
