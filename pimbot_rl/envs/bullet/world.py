@@ -16,6 +16,14 @@ Physics
     robots are all asleep can be *frozen* (:meth:`BulletWorld.freeze`: its robots stop taking
     part in collision detection) and costs nothing more until it is thawed.
 
+Collision filter (``collision_filter``, the ``lite`` preset)
+    By default every link of every robot (chassis, two wheels, two casters) is paired with the
+    floor and with the room's walls. With the filter, the wheels and casters collide only with
+    the floor and the chassis only with the walls and the other robots' chassis; with
+    ``wheel_shape="sphere"`` the wheels' collision shapes are spheres of the wheel radius
+    (which roll on the flat floor like the cylinders, and would stick out of the chassis
+    sideways without the filter).
+
 Visuals
     The floor tiles, zones and door panels have no collision shape, but every body costs the
     physics step ~0.35 us per tick; with ``eager_visuals=False`` they are created on the first
@@ -24,7 +32,10 @@ Visuals
 
 from __future__ import annotations
 
+import functools
 import math
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -45,6 +56,28 @@ _ROOM_GAP = 0.3
 _ZONE_COLOURS = ((0.85, 0.25, 0.2, 1.0), (0.55, 0.6, 0.7, 1.0), (0.2, 0.7, 0.3, 1.0))
 _DOOR_CLOSED = (0.6, 0.15, 0.1, 1.0)
 _DOOR_OPEN = (0.3, 0.95, 0.4, 1.0)
+#: the wheels' collision shapes ``wheel_shape`` can give (the visuals stay cylinders)
+WHEEL_SHAPES = ("cylinder", "sphere")
+# collision groups of ``collision_filter``: wheels and casters touch only the floor, the
+# chassis only the walls and the other robots' chassis
+_CHASSIS, _WALLS, _FLOOR, _WHEELS = 1, 2, 4, 8
+
+
+@functools.cache
+def _sphere_wheel_urdf() -> Path:
+    """The robot URDF with sphere collision shapes of the same radius for the two wheels.
+
+    Written once per process into a new temporary directory (pybullet loads URDFs from files
+    only); everything but the wheels' ``<collision>`` geometry is the shipped file's.
+    """
+    text = robot_urdf_path().read_text()
+    wheel = '<collision>\n      <geometry><cylinder radius="0.033" length="0.018"/></geometry>'
+    if text.count(wheel) != 2:
+        raise RuntimeError("the robot URDF's wheel collision shapes are not the expected cylinders")
+    text = text.replace(wheel, f'<collision>\n      <geometry><sphere radius="{WHEEL_RADIUS}"/></geometry>')
+    path = Path(tempfile.mkdtemp(prefix="pimbot_rl-")) / "diffbot_sphere_wheels.urdf"
+    path.write_text(text)
+    return path
 
 
 class BulletWorld:
@@ -64,6 +97,10 @@ class BulletWorld:
         wheel_torque: torque limit of the wheel motors (N m).
         eager_visuals: create the floor, zone and door bodies at :meth:`build` (``True``) or
             on the first :meth:`render` (``False``).
+        collision_filter: wheels and casters collide only with the floor, the chassis only
+            with the walls and the other robots (module docstring).
+        wheel_shape: the wheels' collision shapes, ``"cylinder"`` (the URDF's) or
+            ``"sphere"`` (needs ``collision_filter``).
 
     Attributes:
         client: the pybullet client, or ``None`` before :meth:`build` and after :meth:`close`.
@@ -83,7 +120,16 @@ class BulletWorld:
         solver_iterations: int,
         wheel_torque: float,
         eager_visuals: bool = True,
+        collision_filter: bool = False,
+        wheel_shape: str = "cylinder",
     ) -> None:
+        if wheel_shape not in WHEEL_SHAPES:
+            raise ValueError(f"wheel_shape must be one of {list(WHEEL_SHAPES)}, got {wheel_shape!r}")
+        if wheel_shape != "cylinder" and not collision_filter:
+            # a sphere wheel sticks out of the chassis sideways: it may only touch the floor
+            raise ValueError("wheel_shape='sphere' needs collision_filter=True")
+        self.collision_filter = collision_filter
+        self.wheel_shape = wheel_shape
         self.n_agents = n_agents
         self.layout = layout
         self.time_step = time_step
@@ -125,7 +171,7 @@ class BulletWorld:
         self.origin = np.stack([idx % n_cols, idx // n_cols], -1) * pitch  # [B, 2]
 
         floor = c.createCollisionShape(pybullet.GEOM_PLANE)
-        c.createMultiBody(0, floor, -1, [0, 0, 0])
+        floor_body = c.createMultiBody(0, floor, -1, [0, 0, 0])
         t, h = WALL_THICKNESS, _WALL_HEIGHT
         wall_half = [[hx + 2 * t, t, h / 2], [hx + 2 * t, t, h / 2], [t, hy, h / 2], [t, hy, h / 2]]
         wall_pos = [
@@ -145,12 +191,13 @@ class BulletWorld:
         self._door_shown = np.zeros(n_rooms, dtype=bool)
         self._door_open = np.zeros(n_rooms, dtype=bool)
         visuals = self._visual_shapes() if self.eager_visuals else None
+        walls = []
         for b in range(n_rooms):
-            c.createMultiBody(0, wall_col, wall_vis, [*self.origin[b], 0])
+            walls.append(c.createMultiBody(0, wall_col, wall_vis, [*self.origin[b], 0]))
             if visuals is not None:  # (v0's order of the bodies: a room's walls, then its visuals)
                 self._room_visuals(b, visuals)
 
-        urdf = str(robot_urdf_path())
+        urdf = str(robot_urdf_path() if self.wheel_shape == "cylinder" else _sphere_wheel_urdf())
         # Load every robot at its own start slot: robots loaded on top of each other would
         # leave contact manifolds behind that perturb the first steps after the teleport.
         orn = pybullet.getQuaternionFromEuler([0, 0, lay.spawn_yaw])
@@ -194,7 +241,23 @@ class BulletWorld:
                 sleepThreshold=_SLEEP_THRESHOLD,
                 activationState=pybullet.ACTIVATION_STATE_ENABLE_SLEEPING,
             )
-        self._links = list(range(-1, c.getNumJoints(self.robot_ids[0])))
+        # (link, group, mask) of a robot's colliders when it takes part in the simulation:
+        # Bullet's defaults for a dynamic body (group 1, colliding with everything), or the
+        # filter's groups.
+        links = range(-1, c.getNumJoints(self.robot_ids[0]))
+        if self.collision_filter:
+            self._link_filters = [
+                (link, *((_CHASSIS, _CHASSIS | _WALLS) if link == -1 else (_WHEELS, _FLOOR)))
+                for link in links
+            ]
+            c.setCollisionFilterGroupMask(floor_body, -1, _FLOOR, _WHEELS)
+            for body in walls:
+                c.setCollisionFilterGroupMask(body, -1, _WALLS, _CHASSIS)
+            for body in self.robot_ids:
+                for link, group, mask in self._link_filters:
+                    c.setCollisionFilterGroupMask(body, link, group, mask)
+        else:
+            self._link_filters = [(link, 1, -1) for link in links]
         self.frozen = np.zeros(n_rooms, dtype=bool)
 
     def _visual_shapes(self) -> tuple[int, list[int], int]:
@@ -287,7 +350,7 @@ class BulletWorld:
         for b in rooms.tolist():
             for body in self.robot_ids[b * self.n_agents : (b + 1) * self.n_agents]:
                 self._change_dynamics(body, -1, activationState=state)
-        self._set_collisions(rooms, 0, 0)
+        self._set_collisions(rooms, 0)
         self.frozen[rooms] = True
 
     def thaw(self, rooms: np.ndarray) -> None:
@@ -295,8 +358,7 @@ class BulletWorld:
         rooms = rooms[self.frozen[rooms]]
         if not len(rooms):
             return
-        # Bullet's defaults for a dynamic body: group 1 (DefaultFilter), colliding with everything
-        self._set_collisions(rooms, 1, -1)
+        self._set_collisions(rooms, None)
         # (re-added colliders would wake their body: it goes back to sleep until it drives)
         state = pybullet.ACTIVATION_STATE_ENABLE_WAKEUP | pybullet.ACTIVATION_STATE_SLEEP
         for b in rooms.tolist():
@@ -304,12 +366,16 @@ class BulletWorld:
                 self._change_dynamics(body, -1, activationState=state)
         self.frozen[rooms] = False
 
-    def _set_collisions(self, rooms: np.ndarray, group: int, mask: int) -> None:
+    def _set_collisions(self, rooms: np.ndarray, off: int | None) -> None:
+        """Give the robots of ``rooms`` their links' own groups and masks (``off=None``), or group and mask ``off``."""
         n, set_mask = self.n_agents, self.client.setCollisionFilterGroupMask
         for b in rooms.tolist():
             for body in self.robot_ids[b * n : (b + 1) * n]:
-                for link in self._links:
-                    set_mask(body, link, group, mask)
+                for link, group, mask in self._link_filters:
+                    if off is None:
+                        set_mask(body, link, group, mask)
+                    else:
+                        set_mask(body, link, off, off)
 
     def read_poses(self, bodies: list[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """World ``xy`` ``[R, 2]`` and ``yaw`` ``[R]`` of ``bodies`` (default: every robot, R = rooms x N)."""
