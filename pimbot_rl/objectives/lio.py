@@ -52,6 +52,7 @@ from pimbot_rl.objectives.lookahead import (
 )
 from pimbot_rl.objectives.pg import PGLoss
 from pimbot_rl.transforms.act import ActPipeline
+from pimbot_rl.transforms.groups import RowGroup
 
 INCENTIVE_UPDATES = ("own", "coupled")
 COST_UNITS = ("incentive", "sigmoid")
@@ -281,12 +282,42 @@ class LIOLoss(PGLoss):
         received = incentive.sum(-2)  # column sums: what every recipient gets (diag is zero)
         return reward + received, scale
 
-    def _has_hidden_transforms(self) -> bool:
+    def _hidden_transforms(self) -> list[Transform]:
+        """The learn-time transforms the givers' model leaves out (adversarial, not modelled)."""
+        if self.lookahead_models_adversary:
+            return []
         # (a transform of the outer credit and ownership alone changes no recipient's step)
-        return (not self.lookahead_models_adversary) and any(
-            getattr(t, "adversarial", False) and set(_in_keys(t)) - {keys.OUTER_REWARD, keys.EXCLUSIVE_GIVER}
+        return [
+            t
             for t in self.learn_transforms
+            if getattr(t, "adversarial", False)
+            and set(_in_keys(t)) - {keys.OUTER_REWARD, keys.EXCLUSIVE_GIVER}
+        ]
+
+    def _has_hidden_transforms(self) -> bool:
+        return bool(self._hidden_transforms())
+
+    def _hidden_rows(self) -> torch.Tensor | None:
+        """The rows of the seed dim a hidden transform acts on, if that is not every row.
+
+        In a packed trainer each condition's transforms are :class:`RowGroup` s: only their
+        rows can take another step than the givers' model of it. ``None`` means every row (a
+        hidden transform of the whole batch, or rows that cover it), or a case the row-subset
+        step does not handle: parameter batch dims other than one seed dim, or a per-row
+        step size, entropy coefficient or ε (one value per row of the whole batch).
+        """
+        rows: set[int] = set()
+        for t in self._hidden_transforms():
+            if not isinstance(t, RowGroup):
+                return None
+            rows.update(t.rows)
+        n_rows = self.policy_net.param_shape[0] if len(self.policy_net.param_shape) == 1 else None
+        per_row = any(R.is_rows(v) for v in (self.lookahead_lr, self.entropy_coeff)) or (
+            self.policy_net.epsilon.dim() > 0
         )
+        if n_rows is None or per_row or len(rows) == n_rows:
+            return None
+        return torch.tensor(sorted(rows), dtype=torch.long, device=self.policy_net.epsilon.device)
 
     # ------------------------------------------------------------ inner step
     def _actual_objective(self, params, obs, action, reward, valid, incentive) -> torch.Tensor:
@@ -331,18 +362,40 @@ class LIOLoss(PGLoss):
             theta_in, obs.unsqueeze(0), action.unsqueeze(0), learning_reward, valid.unsqueeze(0), scale, p + 1
         )
         model_params = policy_step(j_model, theta_in, self.lookahead_lr, create_graph=True, lead=1)
+        j_actual = j_model[0]
+        next_params = [t[0].detach() for t in model_params]
         if self._has_hidden_transforms():
-            j_actual, next_params = self._actual_step(obs, action, reward, valid, inc)
-        else:
-            j_actual = j_model[0]
-            next_params = [t[0].detach() for t in model_params]
+            j_actual, next_params = self._actual_step(obs, action, reward, valid, inc, j_actual, next_params)
         return Lookahead(model_params, next_params, inc, j_actual, g)
 
-    def _actual_step(self, obs, action, reward, valid, inc):
-        """θ̂ every agent actually reaches when hidden (adversarial) learn-time transforms apply."""
+    def _actual_step(self, obs, action, reward, valid, inc, j_model, model_next):
+        """θ̂ every agent actually reaches when hidden (adversarial) learn-time transforms apply.
+
+        ``j_model`` ``[*P, N]`` and ``model_next`` (detached) are the givers' model of the step.
+        In a pack whose hidden transforms act on some rows only, the other rows' actual step
+        *is* the modelled one, so only the hidden rows are stepped again (the rest is copied):
+        the same values as stepping every row, at the cost of those rows.
+        """
         theta = self.policy_net.parameter_list()
-        j_actual = self._actual_objective(theta, obs, action, reward, valid, inc.detach())
-        return j_actual, policy_step(j_actual, theta, self.lookahead_lr)
+        rows = self._hidden_rows()
+        if rows is None:
+            j_actual = self._actual_objective(theta, obs, action, reward, valid, inc.detach())
+            return j_actual, policy_step(j_actual, theta, self.lookahead_lr)
+        learning_reward, scale = self._learn_view(inc.detach().unsqueeze(0), reward.unsqueeze(0), model=False)
+        pick = lambda t: t.index_select(0, rows)  # noqa: E731
+        theta_h = [pick(t) for t in theta]
+        j_h = self._inner_objective(
+            theta_h,
+            pick(obs),
+            pick(action),
+            pick(learning_reward[0]),
+            pick(valid),
+            None if scale is None else pick(scale[0]),
+            self.n_param_dims,
+        )
+        stepped = policy_step(j_h, theta_h, self.lookahead_lr)
+        next_params = [m.index_copy(0, rows, h) for m, h in zip(model_next, stepped)]
+        return j_model.index_copy(0, rows, j_h), next_params
 
     def _first_order_lookahead(self, obs, action, reward, valid, inc, learning_reward, scale, g):
         theta = self.policy_net.parameter_list()
@@ -352,10 +405,9 @@ class LIOLoss(PGLoss):
             theta, obs, action, learning_reward[0].detach(), valid, sc0, self.n_param_dims
         )
         model_params = policy_step(j_model, theta, self.lookahead_lr)
+        j_actual, next_params = j_model, model_params
         if self._has_hidden_transforms():
-            j_actual, next_params = self._actual_step(obs, action, reward, valid, inc)
-        else:
-            j_actual, next_params = j_model, model_params
+            j_actual, next_params = self._actual_step(obs, action, reward, valid, inc, j_model, model_params)
         inner = (obs, action, valid, learning_reward, scale)
         return Lookahead(model_params, next_params, inc, j_actual, g, inner)
 

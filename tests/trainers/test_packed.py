@@ -157,3 +157,42 @@ def test_what_cannot_pack_is_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match="share the run_dir"):
         PackedTrainer([a, _cfg(tmp_path, "a", [1])])
     assert math.isfinite(len(group_jobs([a, b, r])))
+
+
+@pytest.mark.parametrize("lookahead_mode", ["first_order", "create_graph"])
+def test_the_actual_step_of_hidden_rows_alone_is_the_step_of_every_row(tmp_path, monkeypatch, lookahead_mode):
+    """In a pack, only the rows of a hidden (unmodelled) learn-time transform take a step other than
+    the givers' model: stepping those rows again gives bit for bit what stepping every row gave."""
+    conditions = ("none", "reverse_policy", "bypass_policy", "partial_communication")
+
+    def pack(name):
+        cfgs = []
+        for i, m in enumerate(conditions):
+            c = _cfg(tmp_path / name, m, [2 * i, 2 * i + 1], m)
+            c.env = EnvConfig(name="er_4_2", n_agents=4, min_at_lever=2)
+            c.algorithm = dataclasses.replace(c.algorithm, lookahead_mode=lookahead_mode)
+            cfgs.append(c.validate())
+        return PackedTrainer(cfgs)
+
+    rows_only, every_row = pack("rows"), pack("every")
+    # reverse policy (rows 2, 3) and partial communication (rows 6, 7) are hidden
+    assert rows_only.loss._hidden_rows().tolist() == [2, 3, 6, 7]
+    monkeypatch.setattr(every_row.loss, "_hidden_rows", lambda: None)
+    for _ in range(4):
+        losses = []
+        for tr in (rows_only, every_row):
+            losses.append(tr.iteration()["loss_actor"])
+            tr.episode += 1
+        assert torch.equal(*losses)
+    for a, b in zip(rows_only.policy.parameter_list(), every_row.policy.parameter_list()):
+        assert torch.equal(a, b)
+    tau = rows_only.last_rollout
+    la_rows, la_every = rows_only.loss.lookahead(tau), every_row.loss.lookahead(every_row.last_rollout)
+    assert torch.equal(la_rows.objective, la_every.objective)
+    for a, b in zip(la_rows.next_params, la_every.next_params):
+        assert torch.equal(a, b)
+    # the hidden rows did move differently from the givers' model of them
+    actual, model = la_rows.next_params[-1], la_rows.model_params[-1].detach()
+    model = model[0] if model.dim() > actual.dim() else model  # (create_graph: one copy per giver)
+    moved = (actual - model).abs().flatten(1).sum(1)
+    assert bool((moved[[2, 3, 6, 7]] > 0).all()) and moved[[0, 1, 4, 5]].sum() == 0
