@@ -58,6 +58,7 @@ trainer's rollout then never stops early).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -277,22 +278,38 @@ def _normalize(key: NestedKey) -> NestedKey:
 
 
 def agent_row(value: torch.Tensor, agent: int) -> torch.Tensor:
-    """``[*B, N, N]`` bool mask of row ``agent`` without its diagonal entry."""
+    """``[*B, N, N]`` bool mask of row ``agent`` without its diagonal entry.
+
+    The masks are built once per (N, agent, device) and shared (read-only): transforms ask for
+    them at every step of every rollout.
+    """
     n = value.shape[-1]
     check_agent(agent, n)
-    mask = torch.zeros(n, n, dtype=torch.bool, device=value.device)
-    mask[agent] = True
-    mask[agent, agent] = False
-    return mask
+    return _agent_row(n, agent, value.device)
 
 
 def agent_entry(value: torch.Tensor, agent: int, agent_dim: int) -> torch.Tensor:
-    """Bool mask selecting agent ``agent`` along ``agent_dim`` (negative) of ``value``'s shape."""
+    """Bool mask selecting agent ``agent`` along ``agent_dim`` (negative) of ``value``'s shape (shared, read-only)."""
     n = value.shape[agent_dim]
     check_agent(agent, n)
-    mask = torch.zeros(n, dtype=torch.bool, device=value.device)
-    mask[agent] = True
-    return mask.view(n, *([1] * (-agent_dim - 1)))
+    return _agent_entry(n, agent, agent_dim, value.device)
+
+
+@functools.lru_cache(maxsize=256)
+def _agent_row(n: int, agent: int, device: torch.device) -> torch.Tensor:
+    with torch.inference_mode(False):  # (a normal tensor, even if first asked for in inference mode)
+        mask = torch.zeros(n, n, dtype=torch.bool, device=device)
+        mask[agent] = True
+        mask[agent, agent] = False
+    return mask
+
+
+@functools.lru_cache(maxsize=256)
+def _agent_entry(n: int, agent: int, agent_dim: int, device: torch.device) -> torch.Tensor:
+    with torch.inference_mode(False):  # (a normal tensor, even if first asked for in inference mode)
+        mask = torch.zeros(n, dtype=torch.bool, device=device)
+        mask[agent] = True
+        return mask.view(n, *([1] * (-agent_dim - 1)))
 
 
 LEAD_DIMS = keys.LEAD_DIMS

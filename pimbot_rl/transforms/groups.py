@@ -177,6 +177,8 @@ class RowGroup(AgentTransform):
                 f"RowGroup({type(self.inner).__name__}).update: expected a batch with {self.n_rows} "
                 f"rows first, got batch size {tuple(batch.shape)}"
             )
+        if type(self.inner).update is AgentTransform.update:
+            return  # no statistics to update: the group's rows need not be sliced out
         self.inner.update(batch[self.start : self.stop])
 
     def set_episode(self, episode: int) -> None:
