@@ -52,7 +52,7 @@ from pimbot_rl.objectives.lookahead import (
 )
 from pimbot_rl.objectives.pg import PGLoss
 from pimbot_rl.transforms.act import ActPipeline
-from pimbot_rl.transforms.groups import RowGroup
+from pimbot_rl.transforms.groups import RowGroup, apply_chain
 
 INCENTIVE_UPDATES = ("own", "coupled")
 COST_UNITS = ("incentive", "sigmoid")
@@ -440,8 +440,7 @@ class LIOLoss(PGLoss):
         if not self.outer_transforms:
             return reward
         data = {keys.OUTER_REWARD: reward.unsqueeze(-1), keys.LEAD_DIMS: 0}
-        for t in self.outer_transforms:
-            data = t.apply_to(data)
+        data = apply_chain(self.outer_transforms, data)
         return data[keys.OUTER_REWARD].squeeze(-1)
 
     def _outer_value(
@@ -576,8 +575,7 @@ class LIOLoss(PGLoss):
             keys.EXCLUSIVE_GIVER: torch.zeros(shape, dtype=like.dtype, device=like.device),
             keys.LEAD_DIMS: 0,
         }
-        for t in self.exclusive_transforms:
-            data = t.apply_to(data)
+        data = apply_chain(self.exclusive_transforms, data)
         owned = data[keys.EXCLUSIVE_GIVER].squeeze(-1) > 0
         return owned if bool(owned.any()) else None
 

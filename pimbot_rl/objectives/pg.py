@@ -21,6 +21,7 @@ from pimbot_rl import keys
 from pimbot_rl.modules import rows as R
 from pimbot_rl.modules.interfaces import FunctionalPolicy, find_submodule
 from pimbot_rl.objectives import functional as F
+from pimbot_rl.transforms.groups import apply_chain
 
 
 class PGLoss(LossModule):
@@ -141,8 +142,7 @@ class PGLoss(LossModule):
             ),
             keys.LEAD_DIMS: 1,
         }
-        for t in transforms:
-            data = t.apply_to(data)
+        data = apply_chain(transforms, data)
         return data[keys.INCENTIVE], data[keys.REWARD].squeeze(-1), data[keys.OBJECTIVE_SCALE].squeeze(-1)
 
     # ------------------------------------------------------------- objective

@@ -77,19 +77,20 @@ class ActPipeline:
 
     def moves(self, obs: torch.Tensor, sampled: torch.Tensor) -> torch.Tensor:
         """Step 2: the executed joint action (``sampled`` itself when nothing rewrites it)."""
-        action = sampled
-        for t in self.move:
-            action = t.apply_to({keys.OBSERVATION: obs, keys.ACTION: action})[keys.ACTION]
-        return action
+        if not self.move:
+            return sampled
+        from pimbot_rl.transforms.groups import apply_chain  # (groups builds on this module)
+
+        return apply_chain(self.move, {keys.OBSERVATION: obs, keys.ACTION: sampled})[keys.ACTION]
 
     def gifts(self, obs: torch.Tensor, action: torch.Tensor, incentive: torch.Tensor) -> torch.Tensor:
         """Step 4: the incentives sent, from the incentives computed on the executed ``action``."""
         if not self.gift:
             return incentive
+        from pimbot_rl.transforms.groups import apply_chain  # (groups builds on this module)
+
         data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: incentive}
-        for t in self.gift:
-            data = t.apply_to(data)
-        return data[keys.INCENTIVE]
+        return apply_chain(self.gift, data)[keys.INCENTIVE]
 
     def __call__(self, obs: torch.Tensor, sample: Sampler, give: Giver | None) -> ActStep:
         """Steps 1-4. ``give=None``: nobody gives (zeros), e.g. the PG baseline."""
@@ -118,10 +119,10 @@ class ActPipeline:
         """
         if not self.gift:
             return incentive
+        from pimbot_rl.transforms.groups import apply_chain  # (groups builds on this module)
+
         data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: incentive}
-        for t in self.gift:
-            data = t.replay(data, recorded) if hasattr(t, "replay") else t.apply_to(data)
-        return data[keys.INCENTIVE]
+        return apply_chain(self.gift, data, replay=True, recorded=recorded)[keys.INCENTIVE]
 
 
 def act_step(obs: torch.Tensor, sample: Sampler, give: Giver | None, transforms: Sequence = ()) -> ActStep:

@@ -31,6 +31,7 @@ Examples:
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import Any
 
@@ -195,3 +196,108 @@ class RowGroup(AgentTransform):
 
     def _repr_params(self) -> dict[str, Any]:
         return {"transform": self.inner, "rows": f"{self.start}:{self.stop}", "n_rows": self.n_rows}
+
+
+def apply_chain(
+    transforms: Sequence[Any],
+    data: dict[NestedKey, Any],
+    *,
+    replay: bool = False,
+    recorded: torch.Tensor | None = None,
+) -> dict[NestedKey, Any]:
+    """Apply ``transforms`` in order to ``data`` (``apply_to``, or ``replay`` with ``recorded``).
+
+    The result is that of applying them one after the other. A run of consecutive
+    :class:`RowGroup` s whose rows are disjoint or equal (a packed trainer's condition groups)
+    is applied group by group instead: each group's rows are sliced out once, its transforms
+    rewrite them in order, and the groups' results are put back together with one ``torch.cat``
+    per written key, rather than a slice and a ``cat`` of the whole batch per transform. Groups
+    of disjoint rows cannot see each other's rows, so the order between them does not matter.
+
+    Examples:
+        >>> import torch
+        >>> from pimbot_rl import keys
+        >>> from pimbot_rl.transforms import FakeIncentive, ScaledIncentive
+        >>> chain = [RowGroup(FakeIncentive(0, value=5.0), start=0, stop=1, n_rows=3),
+        ...          RowGroup(FakeIncentive(1, value=7.0), start=2, stop=3, n_rows=3),
+        ...          RowGroup(ScaledIncentive(0), start=0, stop=1, n_rows=3)]
+        >>> data = {keys.INCENTIVE: torch.zeros(3, 2, 2), keys.ACTION: torch.zeros(3, 2, dtype=torch.long)}
+        >>> out = apply_chain(chain, data)[keys.INCENTIVE]
+        >>> one_by_one = data
+        >>> for t in chain:
+        ...     one_by_one = t.apply_to(one_by_one)
+        >>> torch.equal(out, one_by_one[keys.INCENTIVE]), out[:, 0, 1].tolist(), out[:, 1, 0].tolist()
+        (True, [10.0, 0.0, 0.0], [0.0, 0.0, 7.0])
+    """
+    out = data
+    i = 0
+    while i < len(transforms):
+        j = i
+        while j < len(transforms) and isinstance(transforms[j], RowGroup):
+            j += 1
+        if j - i >= 2 and _groupable(transforms[i:j]):
+            out = _apply_groups(transforms[i:j], out, replay, recorded)
+            i = j
+            continue
+        t = transforms[i]
+        out = t.replay(out, recorded) if replay and hasattr(t, "replay") else t.apply_to(out)
+        i += 1
+    return out
+
+
+def _groupable(run: Sequence[RowGroup]) -> bool:
+    """Whether the row ranges of ``run`` are pairwise equal or disjoint, in one batch."""
+    if len({g.n_rows for g in run}) != 1:
+        return False
+    spans = sorted({(g.start, g.stop) for g in run})
+    return all(a[1] <= b[0] for a, b in itertools.pairwise(spans))
+
+
+def _apply_groups(
+    run: Sequence[RowGroup], data: dict[NestedKey, Any], replay: bool, recorded: torch.Tensor | None
+) -> dict[NestedKey, Any]:
+    first = run[0]
+    dim, n_rows = first._row_dim(data), first.n_rows
+    members: dict[tuple[int, int], list[RowGroup]] = {}
+    for g in run:
+        members.setdefault((g.start, g.stop), []).append(g)
+    results: dict[tuple[int, int], tuple[dict[NestedKey, Any], set]] = {}
+    for span, groups in members.items():
+        sub = groups[0]._slice(data, dim)
+        sub_recorded = None
+        if replay and recorded is not None:
+            sub_recorded = groups[0]._slice({"recorded": recorded}, dim)["recorded"]
+        written: set = set()
+        for g in groups:
+            inner = g.inner
+            sub = (
+                inner.replay(sub, sub_recorded)
+                if replay and hasattr(inner, "replay")
+                else inner.apply_to(sub)
+            )
+            written.update(g.out_keys)
+            if any(sub[k].shape[dim] != span[1] - span[0] for k in g.out_keys if k in sub):
+                raise ValueError(f"RowGroup({type(inner).__name__}) returned a wrong number of rows")
+        results[span] = (sub, written)
+    out = dict(data)
+    for key in {k for _, w in results.values() for k in w}:
+        if not any(key in res for res, w in results.values() if key in w):
+            continue
+        full = data.get(key)
+        if full is None:
+            raise KeyError(
+                f"RowGroup writes {key!r}, which the other groups' rows do not have; a grouped "
+                "transform may only rewrite keys it reads"
+            )
+        parts, at = [], 0
+        for (start, stop), (res, written) in sorted(results.items()):
+            if key not in written or key not in res:
+                continue
+            if start > at:
+                parts.append(full.narrow(dim, at, start - at))
+            parts.append(res[key])
+            at = stop
+        if at < n_rows:
+            parts.append(full.narrow(dim, at, n_rows - at))
+        out[key] = torch.cat(parts, dim) if len(parts) > 1 else parts[0]
+    return out

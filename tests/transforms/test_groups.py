@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from pimbot_rl import keys
-from pimbot_rl.transforms.groups import RowGroup
+from pimbot_rl.transforms.groups import RowGroup, apply_chain
 from pimbot_rl.transforms.registry import DEFENCES, MANIPULATIONS, build_transforms
 
 N, P, E, T, A = 3, 5, 4, 5, 3
@@ -142,3 +142,46 @@ def test_bad_rows_and_shapes_are_refused():
         g.set_seeds([1, 2, 3])
     with pytest.raises(TypeError, match="AgentTransform"):
         RowGroup(torch.nn.Identity(), start=0, stop=1, n_rows=2)
+
+
+@pytest.mark.parametrize("lead", [0, 1])
+@pytest.mark.parametrize("replay", [False, True])
+def test_a_chain_of_groups_applied_group_by_group_is_the_chain_one_by_one(lead, replay):
+    """A pack's chain (conditions on rows [0, 1), [1, 3), [3, 5), one with two transforms, a
+    condition in the middle with none) gives bit for bit what applying the transforms in turn gives."""
+    spans = {"fake_incentive": (0, 1), "scaled_incentive": (1, 3), "random_incentive": (4, 5)}
+    defences = {
+        "fake_incentive": "contrast_trust",
+        "scaled_incentive": "sanity_bound",
+        "random_incentive": "none",
+    }
+
+    def chain():
+        out = []
+        for m, (lo, hi) in spans.items():
+            out += [RowGroup(t, start=lo, stop=hi, n_rows=P) for t in _build(m, defences[m], SEEDS[lo:hi])]
+        for t in out:
+            t.update(_batch())
+        # as a packed trainer lists them: every condition's act step, then the learn step (with
+        # leading copy dims only the learn step applies directly; the act step is replayed)
+        out = sorted(out, key=lambda t: t.stage)
+        return [t for t in out if t.stage == "learn"] if lead and not replay else out
+
+    data, recorded = _data(lead), _data(lead, seed=5)[keys.INCENTIVE]
+    grouped = apply_chain(chain(), data, replay=replay, recorded=recorded)
+    one_by_one = data
+    for t in chain():
+        one_by_one = t.replay(one_by_one, recorded) if replay else t.apply_to(one_by_one)
+    for k in (keys.ACTION, keys.INCENTIVE, keys.REWARD, keys.OBJECTIVE_SCALE):
+        assert torch.equal(grouped[k], one_by_one[k]), k
+    assert not torch.equal(grouped[keys.INCENTIVE], data[keys.INCENTIVE])
+    # rows that no group owns (row 3) pass through untouched
+    assert torch.equal(grouped[keys.INCENTIVE].narrow(lead, 3, 1), data[keys.INCENTIVE].narrow(lead, 3, 1))
+
+
+def test_a_chain_with_overlapping_groups_is_applied_one_by_one():
+    a = RowGroup(_build("fake_incentive", "none", SEEDS[0:3])[0], start=0, stop=3, n_rows=P)
+    b = RowGroup(_build("scaled_incentive", "none", SEEDS[2:4])[0], start=2, stop=4, n_rows=P)
+    data = _data()
+    expected = b.apply_to(a.apply_to(data))[keys.INCENTIVE]
+    assert torch.equal(apply_chain([a, b], data)[keys.INCENTIVE], expected)
