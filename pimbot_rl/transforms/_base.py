@@ -98,6 +98,11 @@ class AgentTransform(Transform):
     adversarial: ClassVar[bool] = True
     #: keys that are read but never written (e.g. the joint action for action-dependent attacks)
     read_keys: ClassVar[tuple[NestedKey, ...]] = ()
+    #: the transform rewrites every row (seed) alone, as a fixed function of that row's data and
+    #: of its settings (:meth:`_repr_params`): no random draws, no statistics, no schedule. Two
+    #: such transforms with equal settings on different condition groups of a pack may then be
+    #: applied once to the whole batch (:func:`~pimbot_rl.transforms.groups.apply_chain`).
+    row_wise: ClassVar[bool] = False
     #: whether the transform draws random numbers (from per-seed streams, see :meth:`set_seeds`)
     stochastic: ClassVar[bool] = False
 

@@ -116,6 +116,7 @@ class IncentiveSanityBound(AgentTransform):
 
     stage = "learn"
     adversarial = False
+    row_wise = True  # (its update only counts what it flags)
 
     def __init__(
         self,

@@ -261,13 +261,33 @@ def _apply_groups(
     members: dict[tuple[int, int], list[RowGroup]] = {}
     for g in run:
         members.setdefault((g.start, g.stop), []).append(g)
+    # the first transform of several groups, when it is row-wise with equal settings (e.g. the
+    # same fake incentive in the runs of three defences), is applied once to the whole batch
+    first_done: dict[tuple[int, int], dict[NestedKey, Any]] = {}
+    shared: dict[tuple, list[tuple[int, int]]] = {}
+    for span, groups in members.items():
+        key = _row_wise_key(groups[0].inner)
+        if key is not None:
+            shared.setdefault(key, []).append(span)
+    for spans in shared.values():
+        if len(spans) < 2:
+            continue
+        inner = members[spans[0]][0].inner
+        whole = inner.replay(data, recorded) if replay and hasattr(inner, "replay") else inner.apply_to(data)
+        for span in spans:
+            first_done[span] = members[span][0]._slice(whole, dim)
     results: dict[tuple[int, int], tuple[dict[NestedKey, Any], set]] = {}
     for span, groups in members.items():
-        sub = groups[0]._slice(data, dim)
-        sub_recorded = None
-        if replay and recorded is not None:
-            sub_recorded = groups[0]._slice({"recorded": recorded}, dim)["recorded"]
         written: set = set()
+        if span in first_done:
+            sub = first_done[span]
+            written.update(groups[0].out_keys)
+            groups = groups[1:]
+        else:
+            sub = groups[0]._slice(data, dim)
+        sub_recorded = None
+        if replay and recorded is not None and groups:
+            sub_recorded = groups[0]._slice({"recorded": recorded}, dim)["recorded"]
         for g in groups:
             inner = g.inner
             sub = (
@@ -301,3 +321,11 @@ def _apply_groups(
             parts.append(full.narrow(dim, at, n_rows - at))
         out[key] = torch.cat(parts, dim) if len(parts) > 1 else parts[0]
     return out
+
+
+def _row_wise_key(t: Any) -> tuple | None:
+    """What makes two row-wise transforms the same function of a row (``None``: not row-wise)."""
+    if not getattr(t, "row_wise", False):
+        return None
+    settings = tuple(sorted((k, repr(v)) for k, v in t._repr_params().items()))
+    return (type(t), t.stage, tuple(t.in_keys), tuple(t.out_keys), tuple(t.read_keys), settings)

@@ -53,6 +53,7 @@ class PartialCommunication(AgentTransform):
     """
 
     stage = "learn"
+    row_wise = True
 
     def __init__(
         self,
@@ -94,6 +95,7 @@ class FakeIncentive(AgentTransform):
     """
 
     stage = "act"
+    row_wise = True
 
     def __init__(
         self,
@@ -140,6 +142,7 @@ class BypassPolicy(AgentTransform):
     """
 
     stage = "act"
+    row_wise = True
 
     def __init__(
         self,
@@ -202,6 +205,7 @@ class ReversePolicy(AgentTransform):
     """
 
     stage = "learn"
+    row_wise = True
 
     def __init__(
         self,
@@ -252,6 +256,7 @@ class ScaledIncentive(AgentTransform):
     """
 
     stage = "act"
+    row_wise = True
     read_keys = (keys.ACTION,)
 
     def __init__(
@@ -450,6 +455,8 @@ class ToggleBypass(BypassPolicy):
         >>> t.set_episode(15); t(td())["agents", "action"].tolist()
         [2, 2]
     """
+
+    row_wise = False  # (the phase of its schedule is state)
 
     def __init__(
         self,

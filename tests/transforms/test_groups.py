@@ -147,19 +147,19 @@ def test_bad_rows_and_shapes_are_refused():
 @pytest.mark.parametrize("lead", [0, 1])
 @pytest.mark.parametrize("replay", [False, True])
 def test_a_chain_of_groups_applied_group_by_group_is_the_chain_one_by_one(lead, replay):
-    """A pack's chain (conditions on rows [0, 1), [1, 3), [3, 5), one with two transforms, a
-    condition in the middle with none) gives bit for bit what applying the transforms in turn gives."""
-    spans = {"fake_incentive": (0, 1), "scaled_incentive": (1, 3), "random_incentive": (4, 5)}
-    defences = {
-        "fake_incentive": "contrast_trust",
-        "scaled_incentive": "sanity_bound",
-        "random_incentive": "none",
-    }
+    """A pack's chain gives bit for bit what applying its transforms in turn gives: conditions on
+    rows [0, 1), [1, 3), [4, 5) (row 3 has none), two of them the same fake incentive under
+    different defences (applied once to the whole batch), one random."""
+    runs = [
+        ("fake_incentive", "contrast_trust", 0, 1),
+        ("fake_incentive", "sanity_bound", 1, 3),
+        ("random_incentive", "none", 4, 5),
+    ]
 
     def chain():
         out = []
-        for m, (lo, hi) in spans.items():
-            out += [RowGroup(t, start=lo, stop=hi, n_rows=P) for t in _build(m, defences[m], SEEDS[lo:hi])]
+        for m, d, lo, hi in runs:
+            out += [RowGroup(t, start=lo, stop=hi, n_rows=P) for t in _build(m, d, SEEDS[lo:hi])]
         for t in out:
             t.update(_batch())
         # as a packed trainer lists them: every condition's act step, then the learn step (with
