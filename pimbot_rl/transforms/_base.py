@@ -170,6 +170,15 @@ class AgentTransform(Transform):
     def update(self, batch: TensorDictBase) -> None:
         """Update online statistics from a recorded batch (once per iteration; default: none)."""
 
+    def update_keys(self) -> tuple[NestedKey, ...] | None:
+        """The keys of the batch :meth:`update` reads (``None``: it may read any).
+
+        A condition group hands its transform only these keys of its rows
+        (:meth:`~pimbot_rl.transforms.groups.RowGroup.update`), which is cheaper than slicing
+        the whole recorded batch.
+        """
+        return None
+
     def set_episode(self, episode: int) -> None:
         """Tell a scheduled transform the current training episode (default: ignored)."""
 

@@ -148,6 +148,10 @@ class IncentiveSanityBound(AgentTransform):
             bounded = value.masked_fill(outside, 0.0)
         return torch.where(protect, bounded, value)
 
+    def update_keys(self) -> tuple:
+        """The incentives and the valid-step mask."""
+        return (self.in_keys[0], "valid")
+
     def update(self, batch: TensorDictBase) -> None:
         """Count the batch's protected entries (into ``n_seen``) and those out of bounds (``n_flagged``)."""
         inc = batch.get(self.in_keys[0], None)
@@ -248,6 +252,10 @@ class ActionContrastTrust(_OnlineStatsDefence):
         self.var = torch.zeros(shape, device=device)
         self.count = torch.zeros((*param_shape, n, n), device=device)
         self.action_count = torch.zeros(shape, device=device)
+
+    def update_keys(self) -> tuple:
+        """The incentives, the joint action and the valid-step mask."""
+        return (self.in_keys[0], keys.ACTION, "valid")
 
     def update(self, batch: TensorDictBase) -> None:
         """Update the per-action means ``m``, variances ``v`` and counts with the batch's valid steps."""

@@ -180,6 +180,9 @@ class RowGroup(AgentTransform):
             )
         if type(self.inner).update is AgentTransform.update:
             return  # no statistics to update: the group's rows need not be sliced out
+        needed = self.inner.update_keys()
+        if needed is not None:
+            batch = batch.select(*needed, strict=False)
         self.inner.update(batch[self.start : self.stop])
 
     def set_episode(self, episode: int) -> None:
