@@ -32,8 +32,10 @@ Visuals
 
 from __future__ import annotations
 
+import atexit
 import functools
 import math
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -75,7 +77,9 @@ def _sphere_wheel_urdf() -> Path:
     if text.count(wheel) != 2:
         raise RuntimeError("the robot URDF's wheel collision shapes are not the expected cylinders")
     text = text.replace(wheel, f'<collision>\n      <geometry><sphere radius="{WHEEL_RADIUS}"/></geometry>')
-    path = Path(tempfile.mkdtemp(prefix="pimbot_rl-")) / "diffbot_sphere_wheels.urdf"
+    folder = tempfile.mkdtemp(prefix="pimbot_rl-")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)  # (pybullet has read it by then)
+    path = Path(folder) / "diffbot_sphere_wheels.urdf"
     path.write_text(text)
     return path
 
