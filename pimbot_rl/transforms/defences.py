@@ -300,15 +300,19 @@ class ActionContrastTrust(_OnlineStatsDefence):
 
     def trust(self) -> torch.Tensor:
         """``[*P, N, N]`` trust gate ``w`` of every (sender, receiver) pair (1 before warm-up)."""
-        _, between, within = self._action_moments()
-        r2 = between / (between + within + 1e-8)
-        w = ((r2 - self.r_low) / (self.r_high - self.r_low)).clamp(0.0, 1.0)
-        return torch.where(self.count >= self.warmup, w, torch.ones_like(w))
+        return self._trust_and_offset()[0]
 
     def offset(self) -> torch.Tensor:
         """``[*P, N, N]`` action-independent part ``b`` (0 before warm-up)."""
-        b = self._action_moments()[0]
-        return torch.where(self.count >= self.warmup, b, torch.zeros_like(b))
+        return self._trust_and_offset()[1]
+
+    def _trust_and_offset(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(w, b)`` from one evaluation of the action moments."""
+        m_bar, between, within = self._action_moments()
+        r2 = between / (between + within + 1e-8)
+        w = ((r2 - self.r_low) / (self.r_high - self.r_low)).clamp(0.0, 1.0)
+        warm = self.count >= self.warmup
+        return torch.where(warm, w, torch.ones_like(w)), torch.where(warm, m_bar, torch.zeros_like(m_bar))
 
     def transform_tensor(self, key, value, data):
         """``w · (r - b)`` for the protected receivers (unchanged before any :meth:`update`)."""
@@ -318,7 +322,7 @@ class ActionContrastTrust(_OnlineStatsDefence):
         lead = int(data.get(LEAD_DIMS, 0))
         p = self.n_param_dims
         n_mid = value.dim() - lead - p - 2
-        w, b = self.trust(), self.offset()
+        w, b = self._trust_and_offset()
         shape = (*([1] * lead), *w.shape[:p], *([1] * n_mid), value.shape[-2], value.shape[-1])
         protect = _receiver_mask(value.shape[-1], self.receivers, value.device)
         return torch.where(protect, w.reshape(shape) * (value - b.reshape(shape)), value)
