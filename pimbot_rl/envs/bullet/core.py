@@ -42,7 +42,7 @@ _RULES_STATE = ("position", "total_given", "t")
 #: and door visuals only for rendering. ``"lite"`` is ``fast`` with a cheaper contact model and
 #: 12 Hz: wheels and casters collide only with the floor and the chassis only with the walls
 #: and the other robots (``collision_filter``), and the wheels touch the floor through sphere
-#: collision shapes of the wheel radius (``wheel_shape``); ~1.3x less CPU time than ``fast``,
+#: collision shapes of the wheel radius (``wheel_shape``); 1.1-1.4x less CPU time than ``fast``,
 #: no outcome of the lanes layout changed, but a robot's energy differs from v0's by ~23 %
 #: (median; fast: ~7 %). ``benchmarks/bench_bullet.py --accuracy`` measures them, and what
 #: each difference costs in accuracy (docs/results/ROBOTS.md).
