@@ -331,4 +331,4 @@ def _row_wise_key(t: Any) -> tuple | None:
     if not getattr(t, "row_wise", False):
         return None
     settings = tuple(sorted((k, repr(v)) for k, v in t._repr_params().items()))
-    return (type(t), t.stage, tuple(t.in_keys), tuple(t.out_keys), tuple(t.read_keys), settings)
+    return (type(t), t.agent, t.stage, tuple(t.in_keys), tuple(t.out_keys), tuple(t.read_keys), settings)

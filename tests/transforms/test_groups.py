@@ -185,3 +185,20 @@ def test_a_chain_with_overlapping_groups_is_applied_one_by_one():
     data = _data()
     expected = b.apply_to(a.apply_to(data))[keys.INCENTIVE]
     assert torch.equal(apply_chain([a, b], data)[keys.INCENTIVE], expected)
+
+
+def test_row_wise_transforms_of_other_agents_or_settings_are_not_shared():
+    """Equal classes with another adversary or value stay apart (each group gets its own)."""
+    from pimbot_rl.transforms import FakeIncentive, PartialCommunication
+
+    chain = [
+        RowGroup(PartialCommunication(0), start=0, stop=2, n_rows=P),
+        RowGroup(PartialCommunication(1), start=2, stop=4, n_rows=P),
+        RowGroup(FakeIncentive(2, value=50.0), start=0, stop=2, n_rows=P),
+        RowGroup(FakeIncentive(2, value=10.0), start=4, stop=5, n_rows=P),
+    ]
+    data = _data()
+    one_by_one = data
+    for t in chain:
+        one_by_one = t.apply_to(one_by_one)
+    assert torch.equal(apply_chain(chain, data)[keys.INCENTIVE], one_by_one[keys.INCENTIVE])
