@@ -121,28 +121,8 @@ class RowGroup(AgentTransform):
     def _merge(
         self, data: dict[NestedKey, Any], result: dict[NestedKey, Any], dim: int
     ) -> dict[NestedKey, Any]:
-        out = dict(data)
-        for k in self.out_keys:
-            if k not in result:
-                continue
-            full = data.get(k)
-            if full is None:
-                raise KeyError(
-                    f"RowGroup({type(self.inner).__name__}) writes {k!r}, which the other groups' "
-                    "rows do not have; a grouped transform may only rewrite keys it reads"
-                )
-            n = self.stop - self.start
-            parts = [full.narrow(dim, 0, self.start)] if self.start else []
-            parts.append(result[k])
-            if self.stop < self.n_rows:
-                parts.append(full.narrow(dim, self.stop, self.n_rows - self.stop))
-            if result[k].shape[dim] != n:
-                raise ValueError(
-                    f"RowGroup({type(self.inner).__name__}) returned {result[k].shape[dim]} rows of "
-                    f"{k!r} for a group of {n}"
-                )
-            out[k] = torch.cat(parts, dim) if len(parts) > 1 else result[k]
-        return out
+        _check_rows(self, result, dim)
+        return _merge_rows(data, [(self.start, self.stop, result, self)], dim, self.n_rows)
 
     def apply_to(self, data: dict[NestedKey, torch.Tensor]) -> dict[NestedKey, torch.Tensor]:
         """The wrapped transform's ``apply_to`` on the group's rows; the other rows pass through."""
@@ -279,12 +259,10 @@ def _apply_groups(
         whole = inner.replay(data, recorded) if replay and hasattr(inner, "replay") else inner.apply_to(data)
         for span in spans:
             first_done[span] = members[span][0]._slice(whole, dim)
-    results: dict[tuple[int, int], tuple[dict[NestedKey, Any], set]] = {}
+    results: list[tuple[Any, ...]] = []
     for span, groups in members.items():
-        written: set = set()
         if span in first_done:
             sub = first_done[span]
-            written.update(groups[0].out_keys)
             groups = groups[1:]
         else:
             sub = groups[0]._slice(data, dim)
@@ -298,31 +276,55 @@ def _apply_groups(
                 if replay and hasattr(inner, "replay")
                 else inner.apply_to(sub)
             )
-            written.update(g.out_keys)
-            if any(sub[k].shape[dim] != span[1] - span[0] for k in g.out_keys if k in sub):
-                raise ValueError(f"RowGroup({type(inner).__name__}) returned a wrong number of rows")
-        results[span] = (sub, written)
-    out = dict(data)
-    for key in {k for _, w in results.values() for k in w}:
-        if not any(key in res for res, w in results.values() if key in w):
-            continue
-        full = data.get(key)
-        if full is None:
-            raise KeyError(
-                f"RowGroup writes {key!r}, which the other groups' rows do not have; a grouped "
-                "transform may only rewrite keys it reads"
+            _check_rows(g, sub, dim)
+        results.append((*span, sub, *members[span]))
+    return _merge_rows(data, sorted(results, key=lambda r: r[0]), dim, n_rows)
+
+
+def _check_rows(group: RowGroup, result: dict[NestedKey, Any], dim: int) -> None:
+    """``group``'s transform must return its group's number of rows of every key it writes."""
+    n = group.stop - group.start
+    for k in group.out_keys:
+        if k in result and result[k].shape[dim] != n:
+            raise ValueError(
+                f"RowGroup({type(group.inner).__name__}) returned {result[k].shape[dim]} rows of "
+                f"{k!r} for a group of {n}"
             )
-        parts, at = [], 0
-        for (start, stop), (res, written) in sorted(results.items()):
-            if key not in written or key not in res:
+
+
+def _merge_rows(
+    data: dict[NestedKey, Any],
+    results: Sequence[tuple[Any, ...]],
+    dim: int,
+    n_rows: int,
+) -> dict[NestedKey, Any]:
+    """``data`` with the rows ``[start, stop)`` of every key a group wrote replaced by its result.
+
+    ``results``: ``(start, stop, result, *groups)`` in row order, the ``groups`` whose transforms
+    produced ``result``; every other row of a written key is ``data``'s (one ``torch.cat``).
+    """
+    out = dict(data)
+    written: dict[NestedKey, list[tuple[int, int, torch.Tensor]]] = {}
+    for start, stop, result, *groups in results:
+        for k in {k for g in groups for k in g.out_keys}:
+            if k not in result:
                 continue
+            if data.get(k) is None:
+                raise KeyError(
+                    f"RowGroup({type(groups[0].inner).__name__}) writes {k!r}, which the other groups' "
+                    "rows do not have; a grouped transform may only rewrite keys it reads"
+                )
+            written.setdefault(k, []).append((start, stop, result[k]))
+    for k, pieces in written.items():
+        full, parts, at = data[k], [], 0
+        for start, stop, piece in pieces:
             if start > at:
                 parts.append(full.narrow(dim, at, start - at))
-            parts.append(res[key])
+            parts.append(piece)
             at = stop
         if at < n_rows:
             parts.append(full.narrow(dim, at, n_rows - at))
-        out[key] = torch.cat(parts, dim) if len(parts) > 1 else parts[0]
+        out[k] = torch.cat(parts, dim) if len(parts) > 1 else parts[0]
     return out
 
 
