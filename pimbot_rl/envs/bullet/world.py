@@ -257,9 +257,7 @@ class BulletWorld:
             c.setCollisionFilterGroupMask(floor_body, -1, _FLOOR, _WHEELS)
             for body in walls:
                 c.setCollisionFilterGroupMask(body, -1, _WALLS, _CHASSIS)
-            for body in self.robot_ids:
-                for link, group, mask in self._link_filters:
-                    c.setCollisionFilterGroupMask(body, link, group, mask)
+            self._set_collisions(np.arange(n_rooms), None)
         else:
             self._link_filters = [(link, 1, -1) for link in links]
         self.frozen = np.zeros(n_rooms, dtype=bool)
