@@ -25,8 +25,8 @@ BulletEscapeRoomEnv = pytest.importorskip("pimbot_rl.envs.bullet").BulletEscapeR
 
 ROOMS = [(2, 1), (3, 2), (4, 2), (4, 3)]
 LAYOUTS = ["lanes", "triangle"]
-#: the presets held to parity: the default and the fastest
-PHYSICS = ["fast", "lite"]
+#: the presets held to parity: the default, the fastest Bullet one and the planar model
+PHYSICS = ["fast", "lite", "planar"]
 OUTCOME = (keys.POSITION, keys.REWARD, keys.TERMINATED, keys.DONE, keys.DOOR_OPEN)
 
 

@@ -28,6 +28,7 @@ from torchrl.data import Categorical, Unbounded
 from pimbot_rl import keys
 from pimbot_rl.envs.bullet.controller import drive
 from pimbot_rl.envs.bullet.layout import RoomLayout
+from pimbot_rl.envs.bullet.planar import PlanarWorld
 from pimbot_rl.envs.bullet.world import BulletWorld
 from pimbot_rl.envs.common import State, StepOutput, _check_int, masked_reset
 from pimbot_rl.envs.escape_room import EscapeRoomCore
@@ -44,8 +45,12 @@ _RULES_STATE = ("position", "total_given", "t")
 #: and the other robots (``collision_filter``), and the wheels touch the floor through sphere
 #: collision shapes of the wheel radius (``wheel_shape``); 1.1-1.4x less CPU time than ``fast``,
 #: no outcome of the lanes layout changed, but a robot's energy differs from v0's by ~23 %
-#: (median; fast: ~7 %). ``benchmarks/bench_bullet.py --accuracy`` measures them, and what
-#: each difference costs in accuracy (docs/results/ROBOTS.md).
+#: (median; fast: ~7 %). ``"planar"`` keeps lite's 12 Hz control but moves the robots with
+#: the planar model of :mod:`.planar` instead of Bullet's multibody (``robot_model``): 4.5-7x
+#: less CPU time than the issue-16 baseline and 2-3x less than lite, no outcome of the lanes
+#: layout changed, but a robot stops ~3 cm shorter of its slot and its energy is about half of
+#: v0's (no contact-solver losses while cruising). ``benchmarks/bench_bullet.py --accuracy``
+#: measures them, and what each difference costs in accuracy (docs/results/ROBOTS.md).
 PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
     "v0": {
         "time_step": 1.0 / 20.0,
@@ -55,6 +60,7 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "eager_visuals": True,
         "collision_filter": False,
         "wheel_shape": "cylinder",
+        "robot_model": "bullet",
     },
     "fast": {
         "time_step": 1.0 / 15.0,
@@ -64,6 +70,7 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "eager_visuals": False,
         "collision_filter": False,
         "wheel_shape": "cylinder",
+        "robot_model": "bullet",
     },
     "lite": {
         "time_step": 1.0 / 12.0,
@@ -73,8 +80,21 @@ PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
         "eager_visuals": False,
         "collision_filter": True,
         "wheel_shape": "sphere",
+        "robot_model": "bullet",
+    },
+    "planar": {
+        "time_step": 1.0 / 12.0,
+        "control_substeps": 1,
+        "solver_iterations": 10,
+        "stop_idle_rooms": True,
+        "eager_visuals": False,
+        "collision_filter": False,
+        "wheel_shape": "cylinder",
+        "robot_model": "planar",
     },
 }
+#: the robot models of ``robot_model=``: Bullet's multibody from the URDF, or the planar model
+ROBOT_MODELS = {"bullet": BulletWorld, "planar": PlanarWorld}
 
 
 class BulletEscapeRoomCore(EscapeRoomCore):
@@ -99,10 +119,10 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         layout: ``"lanes"`` (default, collision-free) or ``"triangle"`` (crossing paths).
         zone_spacing: distance between neighbouring zone centres (m, > 0.4).
         slot_spacing: distance between the slots of two robots in a zone (m).
-        physics: the preset (:data:`PHYSICS_PRESETS`: ``"fast"``, ``"v0"`` or ``"lite"``) that
-            gives ``time_step``, ``control_substeps``, ``stop_idle_rooms``, ``eager_visuals``,
-            ``solver_iterations``, ``collision_filter`` and ``wheel_shape`` their values when
-            they are ``None``.
+        physics: the preset (:data:`PHYSICS_PRESETS`: ``"fast"``, ``"v0"``, ``"lite"`` or
+            ``"planar"``) that gives ``time_step``, ``control_substeps``, ``stop_idle_rooms``,
+            ``eager_visuals``, ``solver_iterations``, ``collision_filter``, ``wheel_shape`` and
+            ``robot_model`` their values when they are ``None``.
         time_step: physics time step (s). ``fast``'s 1/15 s changes no outcome of the lanes
             layout and moves a robot's final position by ~1 cm (median) against v0's 1/20 s;
             1/10 s changes lanes outcomes (a robot can leave its lane). Parked robots sleep, so
@@ -133,6 +153,10 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         wheel_shape: ``"cylinder"`` (the URDF's) or ``"sphere"``: the wheels' collision shapes
             become spheres of the wheel radius (one contact point on the floor instead of a
             line; needs ``collision_filter``, as the sphere sticks out of the chassis).
+        robot_model: ``"bullet"`` (Bullet's multibody of the URDF) or ``"planar"`` (the planar
+            model of :mod:`.planar`: same controller, rooms and rules; Bullet only draws the
+            frames, and ``solver_iterations``, ``collision_filter`` and ``wheel_shape`` then
+            shape only the drawn robots).
 
     Time limits (``max_drive_time``, ``stall_time``, ``settle_time``) are counted in control
     ticks, rounded.
@@ -174,6 +198,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         solver_iterations: int | None = None,
         collision_filter: bool | None = None,
         wheel_shape: str | None = None,
+        robot_model: str | None = None,
     ) -> None:
         super().__init__(n_agents, min_at_lever, max_steps, randomize)
         if physics not in PHYSICS_PRESETS:
@@ -186,6 +211,10 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         eager_visuals = preset["eager_visuals"] if eager_visuals is None else eager_visuals
         collision_filter = preset["collision_filter"] if collision_filter is None else collision_filter
         wheel_shape = preset["wheel_shape"] if wheel_shape is None else wheel_shape
+        robot_model = preset["robot_model"] if robot_model is None else robot_model
+        if robot_model not in ROBOT_MODELS:
+            raise ValueError(f"robot_model must be one of {sorted(ROBOT_MODELS)}, got {robot_model!r}")
+        self.robot_model = robot_model
         positive = {
             "zone_spacing": zone_spacing,
             "time_step": time_step,
@@ -241,7 +270,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         #: Diagnostics of the last step (numpy, flat over rooms): ``ticks``, ``collided``.
         self.last_step_info: dict[str, Any] = {}
         #: The physical rooms (built on the first reset).
-        self.world = BulletWorld(
+        self.world = ROBOT_MODELS[robot_model](
             n_agents,
             self.layout,
             time_step=self.time_step,
