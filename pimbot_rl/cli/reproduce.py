@@ -135,6 +135,13 @@ def _parser() -> argparse.ArgumentParser:
         help="where the robot-room evaluations are cached, one JSON per cell and layout, reused while the "
         "checkpoint is the same (default OUT/robots)",
     )
+    p.add_argument(
+        "--robots-physics",
+        default=None,
+        metavar="PRESET",
+        help="the robot rooms' physics preset for --robots (env.options.physics: fast, the default, v0, lite "
+        "or planar; docs/results/ROBOTS.md compares them); cached evaluations of another preset are redone",
+    )
     p.add_argument("--list", action="store_true", help="print the jobs and exit")
     return p
 
@@ -168,6 +175,13 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
     bad = [o for o in args.hydra_override if not o.lstrip("+~").startswith(("hydra.", "hydra/"))]
     if bad:
         p.error(f"--hydra-override takes Hydra settings (hydra.KEY=VALUE or hydra/GROUP=NAME), got {bad}")
+    if args.robots_physics is not None:
+        if not args.robots:
+            p.error("--robots-physics needs --robots")
+        from pimbot_rl.envs.bullet.core import PHYSICS_PRESETS
+
+        if args.robots_physics not in PHYSICS_PRESETS:
+            p.error(f"--robots-physics must be one of {sorted(PHYSICS_PRESETS)}, got {args.robots_physics!r}")
     if args.launcher not in LOCAL_LAUNCHERS and not args.report_only and not args.list:
         from pimbot_rl.experiments.launch import MissingLauncherError, require_launcher
 
@@ -232,6 +246,7 @@ def cmd_reproduce(argv: Sequence[str]) -> None:
         report_only=args.report_only,
         robots=args.robots,
         robots_dir=args.robots_dir,
+        robots_physics=args.robots_physics,
     )
     print(f"report: {path}")
     from pimbot_rl.experiments.report.claims import without_missing

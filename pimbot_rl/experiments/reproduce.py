@@ -147,6 +147,7 @@ def reproduce(
     report_only: bool = False,
     robots: bool = False,
     robots_dir: str | os.PathLike | None = None,
+    robots_physics: str | None = None,
 ) -> tuple[Path, list, list[dict]]:
     """Run ``jobs`` under ``root`` (unless ``report_only``), then write the report.
 
@@ -157,7 +158,8 @@ def reproduce(
     subprocess per job (:func:`~pimbot_rl.experiments.grid.run_grid`); otherwise one Hydra multirun
     (:func:`~pimbot_rl.experiments.grid.run_grid_hydra`). With ``robots`` every trained Escape
     Room cell is also evaluated in the robot room (:func:`~pimbot_rl.experiments.robots.robot_report`,
-    results cached in ``robots_dir``, default ``root/robots``) and the report gets its section.
+    results cached in ``robots_dir``, default ``root/robots``, in the robot rooms' physics preset
+    ``robots_physics``, default theirs) and the report gets its section.
     Returns the report's path, its claims and the results of the jobs that failed.
     """
     from pimbot_rl.experiments.grid import incentive_update_of, run_grid, run_grid_hydra, run_grid_packed
@@ -240,7 +242,11 @@ def reproduce(
         from pimbot_rl.experiments.robots import robot_report
 
         appendix = robot_report(
-            root, report_dir, robots_dir if robots_dir is not None else root / "robots", algorithm=algorithm
+            root,
+            report_dir,
+            robots_dir if robots_dir is not None else root / "robots",
+            algorithm=algorithm,
+            physics=None if robots_physics is None else {"physics": robots_physics},
         )
     path, claims, _ = build_report(
         root,

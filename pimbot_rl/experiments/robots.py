@@ -347,19 +347,28 @@ def robot_report(
     algorithm: str = DEFAULT_ALGORITHM,
     evaluate: bool = True,
     gif_layout: str = "triangle",
+    physics: dict[str, Any] | None = None,
     h: str = "##",
     log=print,
 ) -> list[str]:
     """The report's robot section: every grid run on robots, and the ER(2,1) conditions filmed.
 
     Evaluates (or reuses) every grid run on robots and returns the section's lines; also
-    writes it alone to ``report_dir/ROBOTS.md``. GIFs go to ``report_dir/figures/robots/<condition>.gif`` (made once; delete one to remake it).
+    writes it alone to ``report_dir/ROBOTS.md``. ``physics``: more options of the robot rooms
+    (:func:`transfer_run`), e.g. ``{"physics": "planar"}``; the GIFs keep the default physics. GIFs go to ``report_dir/figures/robots/<condition>.gif`` (made once; delete one to remake it).
     """
     from pimbot_rl.experiments.report.robots import robot_section
 
     report_dir, robots_dir = Path(report_dir), Path(robots_dir)
     results, missing = run_transfers(
-        root, robots_dir, layouts=layouts, n_eval=n_eval, algorithm=algorithm, evaluate=evaluate, log=log
+        root,
+        robots_dir,
+        layouts=layouts,
+        n_eval=n_eval,
+        physics=physics,
+        algorithm=algorithm,
+        evaluate=evaluate,
+        log=log,
     )
     gifs: dict[str, Path] = {}
     runs, _ = grid_runs(root, rooms=[GIF_ROOM], algorithm=algorithm)

@@ -136,6 +136,41 @@ def test_reproduce_robots_report_only_evaluates_an_existing_grid(grid, tmp_path)
     assert "![LIO on robots](figures/robots/none.gif)" in text
     assert len(list(cache.glob("*.json"))) == 4  # 2 cells x 2 layouts
     assert not (grid / "robots").exists()  # nothing written into the grid
+    assert "env.options.physics" not in text
+    # another physics preset: the cached evaluations are redone with it, and the report says so
+    cli.main(
+        [
+            *argv,
+            "--robots-dir",
+            str(cache),
+            "--algorithm",
+            "lio",
+            "--rooms",
+            "er_2_1",
+            "--robots-physics",
+            "planar",
+        ]
+    )
+    text = (report / "REPORT.md").read_text()
+    assert "env.options.layout=LAYOUT env.options.physics=planar` gives the same numbers" in text
+    cached = [json.loads(p.read_text()) for p in cache.glob("*.json")]
+    assert len(cached) == 4 and all(c["physics"] == {"physics": "planar"} for c in cached)
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        (["--robots", "--robots-physics", "slow"], "--robots-physics must be one of"),
+        (["--robots-physics", "planar"], "--robots-physics needs --robots"),
+    ],
+)
+def test_reproduce_rejects_a_bad_robots_physics_before_any_work(tmp_path, capsys, extra, match):
+    from pimbot_rl import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["reproduce", "--report-only", "--out", str(tmp_path / "grid"), *extra])
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "grid").exists()
 
 
 def test_train_init_from_fine_tunes_a_grid_policy_on_robots(grid, tmp_path):

@@ -153,13 +153,17 @@ def robot_section(
         return []
     n_seeds = len(results[0].seeds)
     n_eval = n_eval or results[0].n_eval
+    options = "".join(f" env.options.{k}={v}" for k, v in sorted(results[0].physics.items()))
+    physics = (
+        f"with `{options.strip()}`" if options else "with its default physics"
+    )  # (what every result was evaluated with: run_transfers keeps one setting per report)
     lines = [
         f"{h} The grid's policies on robots (pybullet robot room)",
         "",
         f"Every complete Escape Room run of the grid, evaluated with its final checkpoint in the robot room of "
-        f"the same game (`configs/env/bullet_er_N_M.yaml`) in both layouts, and in its abstract room: {n_seeds} "
-        f"seeds × {n_eval} episodes, ε = 0, the adversary still manipulating (`pimbot-rl evaluate RUN_DIR "
-        "env=bullet_er_N_M env.options.layout=LAYOUT` gives the same numbers). Each robot episode has an "
+        f"the same game (`configs/env/bullet_er_N_M.yaml`, {physics}) in both layouts, and in its abstract room: "
+        f"{n_seeds} seeds × {n_eval} episodes, ε = 0, the adversary still manipulating (`pimbot-rl evaluate "
+        f"RUN_DIR env=bullet_er_N_M env.options.layout=LAYOUT{options}` gives the same numbers). Each robot episode has an "
         "abstract twin that samples the same random numbers, so they take the same actions until the physics "
         "makes a state differ. Values are means over all episodes (seeds × episodes). *lanes*: every robot "
         "drives in its own lane (no contact possible); *triangle*: paths cross, robots collide and block each "
