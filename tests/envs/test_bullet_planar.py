@@ -228,3 +228,15 @@ def test_frames_show_the_robots_where_the_model_has_them():
         for u, v in world.pixels(room, poses[:, :2], 160, 120, top_down=True, z=0.11).round().astype(int):
             r, g, b = frame[v, u].astype(int)
             assert b > r + 60 and b > g + 30  # the robot's blue body
+
+
+def test_env_options_physics_selects_the_model_from_the_command_line():
+    from pimbot_rl.config.compose import compose_config
+    from pimbot_rl.envs.registry import make_core
+
+    for override, model in (([], bullet.BulletWorld), (["env.options.physics=planar"], PlanarWorld)):
+        env = compose_config(["env=bullet_er_4_2", *override]).env
+        core = make_core(
+            env.kind, n_agents=env.n_agents, min_at_lever=env.min_at_lever, options=dict(env.options)
+        )
+        assert type(core.world) is model and core.layout_name == "lanes"

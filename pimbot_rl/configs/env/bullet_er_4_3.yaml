@@ -9,6 +9,8 @@ randomize: false
 # "triangle" makes paths cross so robots collide and can block each other
 options:
   layout: lanes
+  # fast (the default), v0, lite or planar: speed against accuracy, docs/results/ROBOTS.md
+  physics: fast
 # reference LIO hyperparameters for Escape Room (docs/SCIENCE.md §3.10); algorithm/*.yaml reads them
 reference:
   policy_hidden: [64, 32]
