@@ -23,10 +23,11 @@ from pimbot_rl import keys  # noqa: E402
 
 bullet = pytest.importorskip("pimbot_rl.envs.bullet")
 from pimbot_rl.envs.bullet import layout  # noqa: E402
-from pimbot_rl.envs.bullet.planar import PlanarWorld, robot_inertia  # noqa: E402
+from pimbot_rl.envs.bullet.planar import PlanarWorld, robot_spec  # noqa: E402
 
 BulletEscapeRoomCore = bullet.BulletEscapeRoomCore
 BulletEscapeRoomEnv = bullet.BulletEscapeRoomEnv
+record_episode = bullet.record_episode
 CPU = torch.device("cpu")
 DT = 1 / 12
 
@@ -82,11 +83,13 @@ def test_mass_properties_are_bullets_reading_of_the_urdf():
         rot = np.array(c.getMatrixFromQuaternion(orn)).reshape(3, 3)
         mass += m
         yaw += (rot @ np.diag(diagonal) @ rot.T)[2, 2] + m * np.sum((np.array(pos[:2]) - base_xy) ** 2)
-    inertia = robot_inertia()
+    inertia = robot_spec()
     assert inertia.mass == pytest.approx(mass, rel=1e-9)
     assert inertia.yaw_inertia == pytest.approx(yaw, rel=1e-6)
     wheel = c.getDynamicsInfo(body, core.world.wheels[0])[2]
     assert inertia.wheel_inertia == pytest.approx(max(wheel))  # the spin axis has the largest
+    assert list(inertia.wheel_joints) == core.world.wheels
+    assert inertia.wheel_speed_limit == core.world.max_wheel_speed
 
 
 # ------------------------------------------------------------------------ motors, kinematics
@@ -97,7 +100,7 @@ def test_a_reachable_wheel_command_is_reached_in_one_step_and_drives_the_unicycl
     world.step_simulation()
     (s_left, s_right) = world.get_joints(world.robot_ids[0], world.wheels)
     assert s_left[1] == s_right[1] == 5.0
-    a, c = robot_inertia().wheel_mass_matrix()
+    a, c = robot_spec().wheel_mass_matrix()
     assert s_left[3] == pytest.approx((a + c) * 5.0 / DT)  # the impulse that reaches it
     xy, yaw = world.read_poses()
     step = layout.WHEEL_RADIUS * 5.0 * DT
@@ -207,7 +210,7 @@ def test_a_move_costs_the_work_of_starting_and_stopping_and_ends_at_the_slot():
     energy, distance = out.extras[keys.ENERGY].flatten(), out.extras[keys.DISTANCE].flatten()
     assert energy[0] == pytest.approx(energy[1]) and distance[0] == pytest.approx(distance[1])
     # spinning the wheels up to cruise needs at least the kinetic energy of robot and wheels
-    inertia = robot_inertia()
+    inertia = robot_spec()
     omega = core.max_speed / layout.WHEEL_RADIUS
     kinetic = inertia.mass * core.max_speed**2 / 2 + inertia.wheel_inertia * omega**2
     assert kinetic < energy[0] < 4 * kinetic
@@ -240,3 +243,37 @@ def test_env_options_physics_selects_the_model_from_the_command_line():
             env.kind, n_agents=env.n_agents, min_at_lever=env.min_at_lever, options=dict(env.options)
         )
         assert type(core.world) is model and core.layout_name == "lanes"
+
+
+def test_bullets_rooms_are_made_only_to_draw_a_frame():
+    core = BulletEscapeRoomCore(2, 1, layout="triangle", physics="planar")
+    state = core.reset(None, None, CPU, None, torch.Size([2]))
+    state, out = core.step(state, torch.tensor([[0, 2], [2, 0]]), torch.zeros(2, 2, 2))
+    assert core.world.client is None  # training and evaluation never need Bullet
+    frame = core.render(room=0, width=64, height=48)
+    assert core.world.client is not None and frame.std() > 10
+    # stepping after drawing is the model's, as before: the same as a world never drawn
+    ref = BulletEscapeRoomCore(2, 1, layout="triangle", physics="planar")
+    s_ref = ref.reset(None, None, CPU, None, torch.Size([2]))
+    s_ref, _ = ref.step(s_ref, torch.tensor([[0, 2], [2, 0]]), torch.zeros(2, 2, 2))
+    state, _ = core.step(state, torch.tensor([[1, 1], [0, 0]]), torch.zeros(2, 2, 2))
+    s_ref, _ = ref.step(s_ref, torch.tensor([[1, 1], [0, 0]]), torch.zeros(2, 2, 2))
+    assert torch.equal(state["pose"], s_ref["pose"])
+    # a new batch size drops the drawn rooms; the next frame draws the new ones
+    core.reset(None, None, CPU, None, torch.Size([3]))
+    assert core.render(room=2, width=64, height=48).shape == (48, 64, 3)
+    with pytest.raises(IndexError):
+        core.render(room=3)
+    core.close()
+    with pytest.raises(RuntimeError, match="reset before rendering"):
+        core.render()
+
+
+def test_record_episode_films_the_planar_robots(tmp_path):
+    import imageio.v3 as iio
+
+    env = BulletEscapeRoomEnv(2, 1, layout="triangle", physics="planar")
+    path = record_episode(env, [[2, 0], [1, 1]], tmp_path / "ep.gif", width=64, height=48, top_down=True)
+    frames = iio.imread(path)
+    assert frames.shape[0] > 5 and frames.shape[1:] == (48, 64, 3)
+    assert np.abs(frames[0].astype(int) - frames[len(frames) // 2].astype(int)).sum() > 0  # they move

@@ -299,7 +299,7 @@ class BulletEscapeRoomCore(EscapeRoomCore):
         # the abstract room's fresh state: the same start positions, drawn the same way
         fresh = super().initial_state(batch_shape, device, generator)
         if state is None or mask is None:
-            if n_rooms != self.world.n_rooms or self.world.client is None:
+            if n_rooms != self.world.n_rooms or not self.world.built:
                 self.world.build(n_rooms)
             rooms = np.arange(n_rooms)
             new_state = fresh

@@ -13,7 +13,7 @@ The model, per physics step ``dt``
     change by ``M^-1 p``. ``M`` is the robot's mass matrix in wheel coordinates for rolling
     without slipping,
     ``M = [[a, c], [c, a]]``, ``a = m r^2 / 4 + I_z r^2 / b^2 + J``, ``c = m r^2 / 4 - I_z r^2 / b^2``
-    (mass ``m``, yaw inertia ``I_z`` and wheel spin inertia ``J`` from the URDF, wheel radius
+    (mass ``m``, yaw inertia ``I_z`` and wheel spin inertia ``J`` from the URDF, :func:`robot_spec`; wheel radius
     ``r``, track ``b``). A wheel's torque is ``p / dt``, so ``energy`` is the same sum
     ``|torque * velocity| * dt`` as in Bullet.
 
@@ -56,6 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pimbot_rl.envs import rules
 from pimbot_rl.envs.bullet.layout import (
     ROBOT_RADIUS,
     SPAWN_HEIGHT,
@@ -70,18 +71,23 @@ _NO_FORCES = (0.0,) * 6
 
 
 @dataclass(frozen=True)
-class RobotInertia:
-    """The robot's mass properties that the planar model needs, about the wheel axle's centre.
+class RobotSpec:
+    """What the planar model needs of the robot URDF, about the wheel axle's centre.
 
     Attributes:
         mass: total mass (kg).
         yaw_inertia: moment of inertia about the vertical axis (kg m^2).
         wheel_inertia: one wheel's moment of inertia about its axle (kg m^2).
+        wheel_speed_limit: the wheel joints' velocity limit (rad/s).
+        wheel_joints: joint indices ``[left, right]`` of the wheels (Bullet's numbering: the
+            URDF's joints in order).
     """
 
     mass: float
     yaw_inertia: float
     wheel_inertia: float
+    wheel_speed_limit: float
+    wheel_joints: tuple[int, ...]
 
     def wheel_mass_matrix(self) -> tuple[float, float]:
         """``(a, c)`` of the mass matrix ``[[a, c], [c, a]]`` in wheel velocities (module docstring)."""
@@ -109,15 +115,16 @@ def _origin(element: ET.Element | None) -> tuple[np.ndarray, np.ndarray]:
 
 
 @functools.cache
-def robot_inertia() -> RobotInertia:
-    """The mass properties of ``assets/diffbot.urdf`` (every link fixed or jointed to the base).
+def robot_spec() -> RobotSpec:
+    """The mass properties and wheels of ``assets/diffbot.urdf`` (every link jointed to the base).
 
     The yaw inertia adds up every link's inertia tensor turned into the base frame, about the
     vertical axis through the base origin (the wheel axle's centre), with its offset
     (parallel axes). The wheel inertia is a wheel link's inertia about its joint axis.
     """
     robot = ET.parse(robot_urdf_path()).getroot()
-    joint_of = {j.find("child").get("link"): j for j in robot.iter("joint")}
+    joints = list(robot.iter("joint"))
+    joint_of = {j.find("child").get("link"): j for j in joints}
     mass = yaw = 0.0
     wheel = None
     for link in robot.iter("link"):
@@ -138,9 +145,11 @@ def robot_inertia() -> RobotInertia:
         if joint is not None and joint.get("type") in ("continuous", "revolute"):
             axis = np.array([float(v) for v in joint.find("axis").get("xyz").split()])
             wheel = float(axis @ com_rot @ tensor @ com_rot.T @ axis)
-    if wheel is None:
-        raise RuntimeError("the robot URDF has no wheel joint")
-    return RobotInertia(float(mass), float(yaw), wheel)
+    wheels = [k for k, j in enumerate(joints) if j.get("type") in ("continuous", "revolute")]
+    if wheel is None or len(wheels) != 2:
+        raise RuntimeError("the robot URDF does not have two wheel joints")
+    limit = float(joints[wheels[0]].find("limit").get("velocity"))
+    return RobotSpec(float(mass), float(yaw), wheel, limit, tuple(wheels))
 
 
 class PlanarWorld(BulletWorld):
@@ -167,27 +176,46 @@ class PlanarWorld(BulletWorld):
         >>> world.close()
     """
 
+    #: the model's state exists (Bullet's rooms are made only for :meth:`render`)
+    _modelled = False
+
+    @property
+    def built(self) -> bool:
+        """Whether the rooms exist (:meth:`build` was called, :meth:`close` was not since)."""
+        return self._modelled and self.n_rooms > 0
+
     def build(self, n_rooms: int) -> None:
-        """(Re)build the rooms (Bullet's, for rendering) and the model's state, robots at their start slots."""
-        super().build(n_rooms)
-        n_robots = n_rooms * self.n_agents
+        """(Re)build the model's ``n_rooms`` rooms, every robot asleep at its start slot.
+
+        Bullet's rooms (walls, robots, visuals) are made on the first :meth:`render` only.
+        """
+        n, spec = self.n_agents, robot_spec()
+        self.n_rooms = n_rooms
+        self.origin = self.room_origins(n_rooms)
+        self.robot_ids = list(range(n_rooms * n))
+        self.wheels = list(spec.wheel_joints)
+        self.max_wheel_speed = spec.wheel_speed_limit
+        self.frozen = np.zeros(n_rooms, dtype=bool)
+        self._door_bodies: list[int] = []
+        self._door_shown = np.zeros(n_rooms, dtype=bool)
+        self._door_open = np.zeros(n_rooms, dtype=bool)
+        self._drawn: list[int] | None = None  # Bullet's body of every robot, once drawn
         self._k = {body: k for k, body in enumerate(self.robot_ids)}
-        xy, yaw = super().read_poses()
-        self._x, self._y = xy[:, 0].tolist(), xy[:, 1].tolist()
-        self._yaw = yaw.tolist()
-        self._omega = [[0.0, 0.0] for _ in range(n_robots)]
-        self._angle = [[0.0, 0.0] for _ in range(n_robots)]
-        self._torque = [[0.0, 0.0] for _ in range(n_robots)]
-        self._target = [[0.0, 0.0] for _ in range(n_robots)]
-        self._force = [[self.wheel_torque] * 2 for _ in range(n_robots)]
-        self._awake = [False] * n_robots
+        zeros = [[0.0, 0.0] for _ in range(n_rooms * n)]
+        self._x, self._y, self._yaw = [0.0] * len(zeros), [0.0] * len(zeros), [0.0] * len(zeros)
+        self._omega, self._angle, self._torque, self._target, self._force = (
+            [list(z) for z in zeros] for _ in range(5)
+        )
+        self._awake = [False] * len(zeros)
         self._synced = [False] * n_rooms  # Bullet's robots of the room are where the model has them
-        a, c = robot_inertia().wheel_mass_matrix()
+        a, c = spec.wheel_mass_matrix()
         self._mass = (a, c, a * a - c * c)
         self.get_pose = self._get_pose
         self.get_joints = self._get_joints
         self.set_motors = self._set_motors
         self.step_simulation = self._step
+        self._modelled = True
+        self.place(np.arange(n_rooms), np.full((n_rooms, n), rules.START))
 
     # ------------------------------------------------------------ the model's API
     def _get_pose(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
@@ -315,14 +343,37 @@ class PlanarWorld(BulletWorld):
         xy = np.array([[self._x[k], self._y[k]] for k in ks], dtype=float).reshape(-1, 2)
         return xy, np.array([self._yaw[k] for k in ks], dtype=float)
 
+    def _draw(self) -> None:
+        """Make Bullet's rooms (once per :meth:`build`): walls, visuals and a robot body per robot."""
+        if not self.built:
+            raise RuntimeError("the world is built on the first reset; reset before rendering")
+        if self._drawn is not None:
+            return
+        model = (self.robot_ids, self.get_pose, self.get_joints, self.set_motors, self.step_simulation)
+        door_open, frozen = self._door_open.copy(), self.frozen.copy()
+        BulletWorld.build(self, self.n_rooms)  # (rebinds what the model keeps: put back below)
+        self._drawn = self.robot_ids
+        self.robot_ids, self.get_pose, self.get_joints, self.set_motors, self.step_simulation = model
+        self.frozen = frozen
+        self.show_door(np.arange(self.n_rooms), door_open)
+        self._synced = [False] * self.n_rooms
+
+    def camera(self, room: int, width: int, height: int, top_down: bool = False) -> tuple[list, list]:
+        """The camera matrices of room ``room`` (:meth:`BulletWorld.camera`; Bullet's rooms made if need be)."""
+        self._draw()
+        return super().camera(room, width, height, top_down)
+
     def render(
         self, room: int = 0, width: int = 320, height: int = 240, top_down: bool = False
     ) -> np.ndarray:
         """RGB frame of room ``room`` (:meth:`BulletWorld.render`), Bullet's robots put where the model has them."""
-        if self.client is not None and 0 <= room < self.n_rooms and not self._synced[room]:
+        if self.built and not 0 <= room < self.n_rooms:
+            raise IndexError(f"room must be in [0, {self.n_rooms}), got {room}")
+        self._draw()
+        if not self._synced[room]:
             c, n = self.client, self.n_agents
             for k in range(room * n, (room + 1) * n):
-                body, half = self.robot_ids[k], self._yaw[k] / 2
+                body, half = self._drawn[k], self._yaw[k] / 2
                 c.resetBasePositionAndOrientation(
                     body, [self._x[k], self._y[k], SPAWN_HEIGHT], [0.0, 0.0, math.sin(half), math.cos(half)]
                 )
@@ -330,3 +381,9 @@ class PlanarWorld(BulletWorld):
                     c.resetJointState(body, j, q, 0.0)
             self._synced[room] = True
         return super().render(room, width, height, top_down)
+
+    def close(self) -> None:
+        """Drop the model's rooms and disconnect Bullet's client if one was made (a later :meth:`build` remakes them)."""
+        super().close()
+        self._modelled = False
+        self.n_rooms = 0

@@ -169,10 +169,7 @@ class BulletWorld:
 
         n, lay = self.n_agents, self.layout
         hx, hy = lay.half_size
-        n_cols = math.ceil(math.sqrt(n_rooms))
-        pitch = np.array([2 * hx + 2 * WALL_THICKNESS + _ROOM_GAP, 2 * hy + 2 * WALL_THICKNESS + _ROOM_GAP])
-        idx = np.arange(n_rooms)
-        self.origin = np.stack([idx % n_cols, idx // n_cols], -1) * pitch  # [B, 2]
+        self.origin = self.room_origins(n_rooms)
 
         floor = c.createCollisionShape(pybullet.GEOM_PLANE)
         floor_body = c.createMultiBody(0, floor, -1, [0, 0, 0])
@@ -261,6 +258,19 @@ class BulletWorld:
         else:
             self._link_filters = [(link, 1, -1) for link in links]
         self.frozen = np.zeros(n_rooms, dtype=bool)
+
+    @property
+    def built(self) -> bool:
+        """Whether the rooms exist (:meth:`build` was called, :meth:`close` was not since)."""
+        return self.client is not None and self.n_rooms > 0
+
+    def room_origins(self, n_rooms: int) -> np.ndarray:
+        """``[n_rooms, 2]`` world position of every room's centre: a square grid, walls apart by a gap."""
+        hx, hy = self.layout.half_size
+        n_cols = math.ceil(math.sqrt(n_rooms))
+        pitch = np.array([2 * hx + 2 * WALL_THICKNESS + _ROOM_GAP, 2 * hy + 2 * WALL_THICKNESS + _ROOM_GAP])
+        idx = np.arange(n_rooms)
+        return np.stack([idx % n_cols, idx // n_cols], -1) * pitch
 
     def _visual_shapes(self) -> tuple[int, list[int], int]:
         """The floor tile's, the zones' and the door panel's visual shapes (no collision)."""
