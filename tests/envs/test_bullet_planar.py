@@ -277,3 +277,13 @@ def test_record_episode_films_the_planar_robots(tmp_path):
     frames = iio.imread(path)
     assert frames.shape[0] > 5 and frames.shape[1:] == (48, 64, 3)
     assert np.abs(frames[0].astype(int) - frames[len(frames) // 2].astype(int)).sum() > 0  # they move
+
+
+def test_robots_of_a_mirror_symmetric_crossing_get_past_each_other():
+    # triangle start: robot 0 (left) drives to the door (top right), robot 1 to the lever (top
+    # left); their paths are mirror images, and equal contact shares would stall them side by side
+    core = BulletEscapeRoomCore(2, 1, layout="triangle", physics="planar")
+    state = core.reset(None, None, CPU, None, torch.Size([1]))
+    state, out = core.step(state, torch.tensor([[2, 0]]), torch.zeros(1, 2, 2))
+    assert core.last_step_info["collided"].all()  # they did touch
+    assert state["position"].tolist() == [[2, 0]] and not out.extras[keys.BLOCKED].any()

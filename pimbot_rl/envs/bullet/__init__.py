@@ -56,7 +56,10 @@ Physics
     ``physics="v0"`` gives the settings of the first release (1/20 s, every room of a batch
     driven until the whole batch has settled, visuals built eagerly); the presets are
     :data:`~.core.PHYSICS_PRESETS`, and ``benchmarks/bench_bullet.py`` measures their speed
-    and what the faster one costs in accuracy.
+    and what the faster ones cost in accuracy. ``physics="planar"`` replaces Bullet's multibody
+    by a planar model of the same robot (:mod:`.planar`: velocity motors with Bullet's torque
+    bound, the URDF's masses, wheels that do not slip, disc contacts), 2-3x cheaper than
+    ``"lite"``; Bullet then only draws the frames.
 
 Batching
     ``batch_size=[*B]`` rooms live side by side in *one* pybullet client (a grid, each
@@ -72,10 +75,12 @@ Batching
 
 Modules
     :mod:`.layout` (robot geometry, zones and slots; numpy only), :mod:`.world` (the pybullet
-    rooms), :mod:`.controller` (the driving), :mod:`.core` (the game core), :mod:`.env` (the
+    rooms), :mod:`.planar` (the planar robot model), :mod:`.controller` (the driving), :mod:`.core` (the game core), :mod:`.env` (the
     TorchRL env) and :mod:`.recording` (:func:`record_episode`).
 
 Version History:
+    * v2: ``physics="lite"`` (collision filter, sphere wheels, 12 Hz) and ``physics="planar"``
+      (the planar robot model, ``robot_model="planar"``).
     * v1: physics presets (``physics="fast"``, the default: 15 Hz, rooms stop on their own;
       ``"v0"``: the first release's settings), ``step_live``, lazy visuals, the ``collided``
       extra, top-down labelled recordings.

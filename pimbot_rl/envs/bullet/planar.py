@@ -22,8 +22,10 @@ The model, per physics step ``dt``
     integrated along the heading at mid-step.
 
     *Contacts.* Chassis are discs of the chassis radius. Two discs that overlap are pushed
-    apart along the line of their centres, each by half the overlap (a sleeping robot that is
-    hit wakes up), and a disc that crosses a wall is put back against it. Contacts move
+    apart along the line of their centres, the robot of the higher index by three quarters of
+    the overlap and the other by a quarter (equal shares deadlock mirror-symmetric crossings;
+    a sleeping robot that is hit wakes up), and a disc that crosses a wall is put back against
+    it. Contacts move
     positions only: a robot pushing an obstacle keeps its wheel velocities (they slip), and
     the work it does on the obstacle is not counted.
 
@@ -66,6 +68,11 @@ from pimbot_rl.envs.bullet.layout import (
 )
 from pimbot_rl.envs.bullet.world import BulletWorld
 
+#: the share of the overlap of two chassis by which the robot of the higher index is pushed (the
+#: other takes the rest): with equal shares, two robots of a mirror-symmetric crossing (the
+#: triangle layout's start) press against each other side by side until they stall, where
+#: Bullet's sequential solver breaks the symmetry and one passes first
+_YIELD = 0.75
 #: what the planar model reports in place of a joint's reaction forces (nobody reads them)
 _NO_FORCES = (0.0,) * 6
 
@@ -289,11 +296,11 @@ class PlanarWorld(BulletWorld):
                     d = math.sqrt(d2)
                     if d == 0.0:
                         dx, dy, d = 1.0, 0.0, 1.0
-                    push = (touch - d) / (2 * d)
-                    xs[i] -= dx * push
-                    ys[i] -= dy * push
-                    xs[j] += dx * push
-                    ys[j] += dy * push
+                    push = (touch - d) / d
+                    xs[i] -= dx * push * (1 - _YIELD)
+                    ys[i] -= dy * push * (1 - _YIELD)
+                    xs[j] += dx * push * _YIELD
+                    ys[j] += dy * push * _YIELD
                     awake[i] = awake[j] = True  # a sleeping robot that is hit wakes up
             ox, oy = self.origin[b]
             for k in range(lo, lo + n):
