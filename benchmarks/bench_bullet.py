@@ -2,7 +2,8 @@
 
 Every ``--physics`` setting is a preset of :data:`~pimbot_rl.envs.bullet.core.PHYSICS_PRESETS`
 (``v0``: the robot room as first released; ``fast``: the default; ``lite``: fast with the
-collision filter, sphere wheels and 12 Hz) with optional overrides,
+collision filter, sphere wheels and 12 Hz; ``planar``: lite's 12 Hz control with the planar
+robot model instead of Bullet's multibody) with optional overrides,
 ``NAME[,option=value...]``, e.g. ``fast,control_substeps=1``. The first setting is the
 reference the others are compared with.
 
@@ -15,7 +16,7 @@ Speed
     ``env``: ``BulletEscapeRoomEnv.step``, with TorchRL's wrapper), the CPU time of the core
     (what the wall time would be on an idle core: on a shared machine the wall time also
     counts the waits for a CPU), the split of a core step's CPU time into physics
-    (``stepSimulation``), controller (the rest of the drive loop: the control maths, pose and
+    (``stepSimulation``, or the planar model's step), controller (the rest of the drive loop: the control maths, pose and
     joint reads, motor commands, sleeping and freezing) and the rest of the core (rules,
     zones, tensors), and the control ticks per step (of the batch's longest room).
 
@@ -33,7 +34,7 @@ Accuracy (``--accuracy``)
 Usage::
 
     python benchmarks/bench_bullet.py                      # v0 vs fast, ER(2,1) and ER(4,2), B = 1, 8
-    python benchmarks/bench_bullet.py --physics v0 fast lite --accuracy
+    python benchmarks/bench_bullet.py --physics v0 fast lite planar --accuracy
     python benchmarks/bench_bullet.py --accuracy --physics v0 fast "fast,control_substeps=1"
     python benchmarks/bench_bullet.py --rooms 4,3 --batch-sizes 1 --layout triangle
     PYTHONPATH=OLD_CHECKOUT python benchmarks/bench_bullet.py --physics default   # an older version

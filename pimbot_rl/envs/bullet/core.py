@@ -48,7 +48,7 @@ _RULES_STATE = ("position", "total_given", "t")
 #: (median; fast: ~7 %). ``"planar"`` keeps lite's 12 Hz control but moves the robots with
 #: the planar model of :mod:`.planar` instead of Bullet's multibody (``robot_model``): 5.7-8x
 #: less CPU time than the issue-16 baseline and 2-3x less than lite, no outcome of the lanes
-#: layout changed, but a robot stops ~3 cm shorter of its slot and its energy is about half of
+#: layout changed, but a robot stops ~3 cm short of its slot and its energy is about half of
 #: v0's (no contact-solver losses while cruising). ``benchmarks/bench_bullet.py --accuracy``
 #: measures them, and what each difference costs in accuracy (docs/results/ROBOTS.md).
 PHYSICS_PRESETS: dict[str, dict[str, Any]] = {
