@@ -208,12 +208,12 @@ class PlanarWorld(BulletWorld):
         self._door_open = np.zeros(n_rooms, dtype=bool)
         self._drawn: list[int] | None = None  # Bullet's body of every robot, once drawn
         self._k = {body: k for k, body in enumerate(self.robot_ids)}
-        zeros = [[0.0, 0.0] for _ in range(n_rooms * n)]
-        self._x, self._y, self._yaw = [0.0] * len(zeros), [0.0] * len(zeros), [0.0] * len(zeros)
+        count = n_rooms * n  # per robot: pose, and per wheel: velocity, angle, torque, command
+        self._x, self._y, self._yaw = [0.0] * count, [0.0] * count, [0.0] * count
         self._omega, self._angle, self._torque, self._target, self._force = (
-            [list(z) for z in zeros] for _ in range(5)
+            [[0.0, 0.0] for _ in range(count)] for _ in range(5)
         )
-        self._awake = [False] * len(zeros)
+        self._awake = [False] * count
         self._synced = [False] * n_rooms  # Bullet's robots of the room are where the model has them
         a, c = spec.wheel_mass_matrix()
         self._mass = (a, c, a * a - c * c)
@@ -231,6 +231,7 @@ class PlanarWorld(BulletWorld):
         return (self._x[k], self._y[k], SPAWN_HEIGHT), (0.0, 0.0, math.sin(half), math.cos(half))
 
     def _get_joints(self, body: int, joints: list[int]) -> tuple[tuple, ...]:
+        # (joints: the wheels, in the order of self.wheels; pybullet's state tuple per joint)
         k = self._k[body]
         angle, omega, torque = self._angle[k], self._omega[k], self._torque[k]
         return tuple((angle[j], omega[j], _NO_FORCES, torque[j]) for j in range(len(joints)))
