@@ -307,12 +307,36 @@ class ActionContrastTrust(_OnlineStatsDefence):
         return self._trust_and_offset()[1]
 
     def _trust_and_offset(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(w, b)`` from one evaluation of the action moments."""
+        """``(w, b)`` from one evaluation of the action moments.
+
+        They change only with the statistics (:meth:`update`, a loaded state, an in-place edit
+        of a buffer) and the settings, but the learn view asks for them at every call: they
+        are kept until one of those changes (:meth:`_gate_key`).
+        """
+        key = self._gate_key()
+        cached = self.__dict__.get("_gate_cache")
+        if key is not None and cached is not None and _same_key(cached[0], key):
+            return cached[1]
         m_bar, between, within = self._action_moments()
         r2 = between / (between + within + 1e-8)
         w = ((r2 - self.r_low) / (self.r_high - self.r_low)).clamp(0.0, 1.0)
         warm = self.count >= self.warmup
-        return torch.where(warm, w, torch.ones_like(w)), torch.where(warm, m_bar, torch.zeros_like(m_bar))
+        gate = torch.where(warm, w, torch.ones_like(w)), torch.where(warm, m_bar, torch.zeros_like(m_bar))
+        self.__dict__["_gate_cache"] = None if key is None else (key, gate)
+        return gate
+
+    def _gate_key(self) -> tuple | None:
+        """What ``(w, b)`` are a function of: the statistics (each tensor, its version) and settings.
+
+        ``None`` where that cannot be told (inference mode and its tensors keep no versions, and
+        what they compute cannot enter autograd later): nothing is kept then.
+        """
+        if torch.is_inference_mode_enabled():
+            return None
+        stats = [getattr(self, name) for name in self.stats]
+        if any(t.is_inference() for t in stats):
+            return None
+        return (*((t, t._version) for t in stats), self.r_low, self.r_high, self.warmup)
 
     def transform_tensor(self, key, value, data):
         """``w · (r - b)`` for the protected receivers (unchanged before any :meth:`update`)."""
@@ -350,6 +374,13 @@ class ActionContrastTrust(_OnlineStatsDefence):
             "n_actions": self.n_actions,
             "receivers": self.receivers,
         }
+
+
+def _same_key(a: tuple, b: tuple) -> bool:
+    """Whether two :meth:`ActionContrastTrust._gate_key` s are equal (tensors by identity)."""
+    return len(a) == len(b) and all(
+        x[0] is y[0] and x[1] == y[1] if isinstance(x, tuple) else x == y for x, y in zip(a, b)
+    )
 
 
 _OUTCOME_STATS = ("gift", "value", "action_count", "count")

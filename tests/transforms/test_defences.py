@@ -347,6 +347,46 @@ def test_contrast_trust_state_dict_round_trip(nested):
     assert torch.equal(dst(batch.clone()).get(keys.INCENTIVE), src(batch.clone()).get(keys.INCENTIVE))
 
 
+def test_contrast_trust_gate_follows_every_change_of_its_statistics_and_settings():
+    """The trust gate and offset are kept between calls: every way the statistics or the
+    settings change (an update, a loaded state, an in-place edit of a buffer, a setting)
+    must show in the next call, as in a fresh defence of that state."""
+    t = _fit(ActionContrastTrust(warmup=1), _batch(_contingent))
+    batch = _batch(_uniform, seed=7)
+
+    def fresh() -> torch.Tensor:
+        ref = ActionContrastTrust(warmup=t.warmup, r_low=t.r_low, r_high=t.r_high)
+        ref.load_state_dict(t.state_dict())
+        return ref(batch.clone()).get(keys.INCENTIVE)
+
+    def same() -> bool:
+        return torch.equal(t(batch.clone()).get(keys.INCENTIVE), fresh())
+
+    assert same() and same()  # the second call is served by what the first kept
+    before = t(batch.clone()).get(keys.INCENTIVE)
+    changes = [
+        lambda: t.update(_batch(_uniform, seed=1)),  # new statistics
+        lambda: t.load_state_dict(
+            _fit(ActionContrastTrust(warmup=1), _batch(_contingent, seed=3)).state_dict()
+        ),
+        lambda: t.mean.mul_(0.5),  # in place: same tensor, new version
+        lambda: t.count.zero_(),  # back before warm-up: the identity
+        lambda: setattr(t, "warmup", 0),
+        lambda: setattr(t, "r_high", 0.9),
+    ]
+    for change in changes:
+        t(batch.clone())  # (fill what is kept)
+        change()
+        assert same(), change
+    assert not torch.equal(t(batch.clone()).get(keys.INCENTIVE), before)
+    t.update(_batch(_contingent, seed=4))
+    with torch.inference_mode():  # nothing computed in inference mode is kept for later autograd
+        t(batch.clone())
+    inc = batch.get(keys.INCENTIVE).clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(t.apply_to({keys.INCENTIVE: inc})[keys.INCENTIVE].sum(), inc)
+    assert torch.equal(grad[..., 0, 1], t.trust()[0, 1].expand(200, 5))
+
+
 def test_contrast_trust_loads_a_state_without_per_action_counts():
     """A state saved before ``action_count`` existed loads, every action counting as seen."""
     src = _fit(ActionContrastTrust(warmup=1), _batch(_contingent))
