@@ -79,6 +79,8 @@ class RowGroup(AgentTransform):
         self.adversarial = transform.adversarial
         self.stochastic = transform.stochastic
         self.read_keys = tuple(transform.read_keys)
+        #: the keys the wrapped transform reads or writes: the only tensors of its rows it is handed
+        self.data_keys = frozenset((*self.in_keys, *self.out_keys, *self.read_keys))
         if self.stage != "act":
             self.in_keys_inv, self.out_keys_inv = [], []
 
@@ -104,10 +106,20 @@ class RowGroup(AgentTransform):
     def _row_dim(self, data: dict[NestedKey, Any]) -> int:
         return int(data.get(keys.LEAD_DIMS, 0))
 
-    def _slice(self, data: dict[NestedKey, Any], dim: int) -> dict[NestedKey, Any]:
+    def _slice(
+        self, data: dict[NestedKey, Any], dim: int, needed: frozenset | None = None
+    ) -> dict[NestedKey, Any]:
+        """The group's rows of the tensors of ``data`` whose key is in ``needed`` (default: :attr:`data_keys`).
+
+        Other tensors are left out (a transform reads only its in-, out- and read keys); other
+        values (``keys.LEAD_DIMS``) pass as they are.
+        """
+        needed = self.data_keys if needed is None else needed
         out: dict[NestedKey, Any] = {}
         for k, v in data.items():
             if isinstance(v, torch.Tensor) and v.dim() > dim:
+                if k not in needed:
+                    continue
                 if v.shape[dim] != self.n_rows:
                     raise ValueError(
                         f"RowGroup({type(self.inner).__name__}): {k!r} has {v.shape[dim]} rows along "
@@ -136,7 +148,7 @@ class RowGroup(AgentTransform):
         dim = self._row_dim(data)
         sub_recorded = None
         if recorded is not None:
-            sub_recorded = self._slice({"recorded": recorded}, dim)["recorded"]
+            sub_recorded = self._slice({"recorded": recorded}, dim, frozenset({"recorded"}))["recorded"]
         return self._merge(data, self.inner.replay(self._slice(data, dim), sub_recorded), dim)
 
     # ------------------------------------------------------------- plumbing
@@ -252,23 +264,25 @@ def _apply_groups(
         key = _row_wise_key(groups[0].inner)
         if key is not None:
             shared.setdefault(key, []).append(span)
+    # the tensors a span's transforms read or write (all that is sliced out of its rows)
+    needed = {span: frozenset().union(*(g.data_keys for g in groups)) for span, groups in members.items()}
     for spans in shared.values():
         if len(spans) < 2:
             continue
         inner = members[spans[0]][0].inner
         whole = inner.replay(data, recorded) if replay and hasattr(inner, "replay") else inner.apply_to(data)
         for span in spans:
-            first_done[span] = members[span][0]._slice(whole, dim)
+            first_done[span] = members[span][0]._slice(whole, dim, needed[span])
     results: list[tuple[Any, ...]] = []
     for span, groups in members.items():
         if span in first_done:
             sub = first_done[span]
             groups = groups[1:]
         else:
-            sub = groups[0]._slice(data, dim)
+            sub = groups[0]._slice(data, dim, needed[span])
         sub_recorded = None
         if replay and recorded is not None and groups:
-            sub_recorded = groups[0]._slice({"recorded": recorded}, dim)["recorded"]
+            sub_recorded = groups[0]._slice({"recorded": recorded}, dim, frozenset({"recorded"}))["recorded"]
         for g in groups:
             inner = g.inner
             sub = (

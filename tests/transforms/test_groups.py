@@ -202,3 +202,33 @@ def test_row_wise_transforms_of_other_agents_or_settings_are_not_shared():
     for t in chain:
         one_by_one = t.apply_to(one_by_one)
     assert torch.equal(apply_chain(chain, data)[keys.INCENTIVE], one_by_one[keys.INCENTIVE])
+
+
+def test_a_group_hands_its_transform_the_rows_of_its_own_keys_only():
+    """Only the tensors a transform reads or writes are sliced to the group's rows (the rest of
+    ``data`` is never handed to it), alone and in a chain of groups; the others pass through."""
+    from pimbot_rl.transforms import ScaledIncentive
+
+    seen: list[set] = []
+
+    class Spy(ScaledIncentive):
+        def apply_to(self, data):
+            seen.append({k for k, v in data.items() if isinstance(v, torch.Tensor)})
+            return super().apply_to(data)
+
+    data = {
+        keys.INCENTIVE: torch.rand(P, N, N),
+        keys.ACTION: torch.zeros(P, N, dtype=torch.long),
+        keys.OBSERVATION: torch.rand(P, N, 7),
+    }
+    alone = RowGroup(Spy(0), start=START, stop=STOP, n_rows=P).apply_to(data)
+    chain = [RowGroup(Spy(0, up=3.0), start=0, stop=1, n_rows=P), RowGroup(Spy(1), start=2, stop=4, n_rows=P)]
+    out = apply_chain(chain, data)
+    assert seen == [{keys.INCENTIVE, keys.ACTION}] * 3
+    for result in (alone, out):
+        assert result[keys.OBSERVATION] is data[keys.OBSERVATION] and result[keys.ACTION] is data[keys.ACTION]
+    for g in chain:  # each group's rows as its transform makes them of the whole batch
+        assert torch.equal(
+            out[keys.INCENTIVE][g.start : g.stop], g.inner.apply_to(data)[keys.INCENTIVE][g.start : g.stop]
+        )
+    assert torch.equal(out[keys.INCENTIVE][[1, 4]], data[keys.INCENTIVE][[1, 4]])
