@@ -144,19 +144,21 @@ def rollout(
         inc_all = agents["incentive"]
         next_agents["incentive_received"] = rules.incentive_received(inc_all)
         next_agents["incentive_given"] = rules.incentive_given(inc_all)
+    # (every level names the device: a nested tensordict without one is moved to it one by one)
     return TensorDict(
         {
-            keys.AGENTS: TensorDict(agents, batch_size=(*full, n)),
+            keys.AGENTS: TensorDict(agents, batch_size=(*full, n), device=device),
             "valid": valid,
             "next": TensorDict(
                 {
-                    keys.AGENTS: TensorDict(next_agents, batch_size=(*full, n)),
+                    keys.AGENTS: TensorDict(next_agents, batch_size=(*full, n), device=device),
                     keys.DONE: done,
                     keys.TERMINATED: terminated,
                     keys.TRUNCATED: truncated,
                     **next_root,
                 },
                 batch_size=full,
+                device=device,
             ),
         },
         batch_size=full,
