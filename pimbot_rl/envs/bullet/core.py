@@ -46,7 +46,7 @@ _RULES_STATE = ("position", "total_given", "t")
 #: collision shapes of the wheel radius (``wheel_shape``); 1.1-1.4x less CPU time than ``fast``,
 #: no outcome of the lanes layout changed, but a robot's energy differs from v0's by ~23 %
 #: (median; fast: ~7 %). ``"planar"`` keeps lite's 12 Hz control but moves the robots with
-#: the planar model of :mod:`.planar` instead of Bullet's multibody (``robot_model``): 5.7-8x
+#: the planar model of :mod:`.planar` instead of Bullet's multibody (``robot_model``): 4.6-8x
 #: less CPU time than the issue-16 baseline and 2-3x less than lite, no outcome of the lanes
 #: layout changed, but a robot stops ~3 cm short of its slot and its energy is about half of
 #: v0's (no contact-solver losses while cruising). ``benchmarks/bench_bullet.py --accuracy``
