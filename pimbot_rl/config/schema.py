@@ -408,12 +408,31 @@ def config_differences(
         >>> config_differences({"env": {"n_agents": 2}, "threads": 1}, {"env": {"n_agents": 3}, "threads": 4})
         ['env.n_agents']
     """
-    flat_a = {k: v for k, v in _flatten(a).items() if k not in ignore}
-    flat_b = {k: v for k, v in _flatten(b).items() if k not in ignore}
+    flat_a = {k: v for k, v in _flatten(_without_default_options(a)).items() if k not in ignore}
+    flat_b = {k: v for k, v in _flatten(_without_default_options(b)).items() if k not in ignore}
     return sorted(k for k in set(flat_a) | set(flat_b) if flat_a.get(k, _MISSING) != flat_b.get(k, _MISSING))
 
 
 _MISSING = "<missing>"
+
+
+def _without_default_options(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` without the env options set to their env's defaults: the same run as leaving them out.
+
+    (A preset that names a default it used to leave implicit, e.g. the robot room's
+    ``options.physics: fast``, must not make its older runs another configuration.)
+    """
+    env = d.get("env")
+    if not isinstance(env, dict) or not isinstance(env.get("options"), dict) or not env["options"]:
+        return d
+    from pimbot_rl.envs.registry import option_defaults
+
+    try:
+        defaults = option_defaults(env.get("kind"))
+    except (ValueError, ImportError):  # an unknown kind, or one whose package is missing: as written
+        return d
+    options = {k: v for k, v in env["options"].items() if k not in defaults or defaults[k] != v}
+    return {**d, "env": {**env, "options": options}}
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -43,6 +44,20 @@ def _classes_and_args(
     if KIND_GAMES[kind].has_lever:
         return core_class, env_class, (n_agents, min_at_lever, max_steps, randomize)
     return core_class, env_class, (max_steps,)
+
+
+def option_defaults(kind: str) -> dict[str, Any]:
+    """The options ``kind``'s core takes (its keyword-only arguments) and their defaults.
+
+    Examples:
+        >>> option_defaults("escape_room")
+        {}
+    """
+    if kind not in _CLASSES:
+        raise ValueError(f"unknown env kind {kind!r}; accepted: {', '.join(KINDS)}")
+    core_class, _ = _CLASSES[kind]()
+    parameters = inspect.signature(core_class.__init__).parameters.values()
+    return {p.name: p.default for p in parameters if p.kind is p.KEYWORD_ONLY and p.default is not p.empty}
 
 
 def make_core(

@@ -91,3 +91,24 @@ def test_config_differences_flattens_and_ignores_run_only_fields():
     b = {"env": {"n_agents": 2, "options": {"x": 2}}, "logger": [], "seeds": [0, 1], "new": 1}
     assert config_differences(a, b) == ["env.options.x", "new"]
     assert config_differences(a, b, ignore=()) == ["env.options.x", "logger", "new"]
+
+
+def test_an_env_option_at_its_default_is_the_same_run_as_the_option_left_out():
+    """A preset that names a default it used to leave out (the robot room's ``physics: fast``)
+    must not make its older runs another configuration: they resume and count as complete."""
+    pytest.importorskip("pybullet")
+    older = TrainConfig(
+        env=EnvConfig(name="bullet_er_2_1", kind="bullet_escape_room", options={"layout": "lanes"})
+    )
+    named = dataclasses.replace(
+        older, env=dataclasses.replace(older.env, options={"layout": "lanes", "physics": "fast"})
+    )
+    other = dataclasses.replace(
+        older, env=dataclasses.replace(older.env, options={"layout": "lanes", "physics": "planar"})
+    )
+    assert named.learning_differences(older) == [] and named.run_differences(older.to_dict()) == []
+    assert other.learning_differences(older) == ["env.options.physics"]
+    assert other.run_differences(older.to_dict()) == ["env.options.physics"]
+    # an unknown option is compared as written
+    odd = dataclasses.replace(older, env=dataclasses.replace(older.env, options={"layout": "lanes", "x": 1}))
+    assert odd.learning_differences(older) == ["env.options.x"]
