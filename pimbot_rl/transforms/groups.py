@@ -118,17 +118,22 @@ class RowGroup(AgentTransform):
         out: dict[NestedKey, Any] = {}
         for k, v in data.items():
             if isinstance(v, torch.Tensor) and v.dim() > dim:
-                if k not in needed:
-                    continue
-                if v.shape[dim] != self.n_rows:
-                    raise ValueError(
-                        f"RowGroup({type(self.inner).__name__}): {k!r} has {v.shape[dim]} rows along "
-                        f"its seed dim {dim}, expected the batch's {self.n_rows}"
-                    )
-                out[k] = v.narrow(dim, self.start, self.stop - self.start)
+                if k in needed:
+                    out[k] = self._rows(k, v, dim)
             else:
                 out[k] = v
         return out
+
+    def _rows(self, key: NestedKey, value: Any, dim: int) -> Any:
+        """The group's rows of ``value`` along ``dim`` (a value without that dim passes as it is)."""
+        if not (isinstance(value, torch.Tensor) and value.dim() > dim):
+            return value
+        if value.shape[dim] != self.n_rows:
+            raise ValueError(
+                f"RowGroup({type(self.inner).__name__}): {key!r} has {value.shape[dim]} rows along "
+                f"its seed dim {dim}, expected the batch's {self.n_rows}"
+            )
+        return value.narrow(dim, self.start, self.stop - self.start)
 
     def _merge(
         self, data: dict[NestedKey, Any], result: dict[NestedKey, Any], dim: int
@@ -146,9 +151,7 @@ class RowGroup(AgentTransform):
     ) -> dict[NestedKey, torch.Tensor]:
         """The wrapped transform's ``replay`` on the group's rows (and of what they sent)."""
         dim = self._row_dim(data)
-        sub_recorded = None
-        if recorded is not None:
-            sub_recorded = self._slice({"recorded": recorded}, dim, frozenset({"recorded"}))["recorded"]
+        sub_recorded = self._rows("recorded", recorded, dim)
         return self._merge(data, self.inner.replay(self._slice(data, dim), sub_recorded), dim)
 
     # ------------------------------------------------------------- plumbing
@@ -280,9 +283,7 @@ def _apply_groups(
             groups = groups[1:]
         else:
             sub = groups[0]._slice(data, dim, needed[span])
-        sub_recorded = None
-        if replay and recorded is not None and groups:
-            sub_recorded = groups[0]._slice({"recorded": recorded}, dim, frozenset({"recorded"}))["recorded"]
+        sub_recorded = groups[0]._rows("recorded", recorded, dim) if replay and groups else None
         for g in groups:
             inner = g.inner
             sub = (
