@@ -66,6 +66,50 @@ class EscapeRoomCore(GameCore):
             raise ValueError(f"randomize must be True or False, got {randomize!r}")
         self.randomize = bool(randomize)
         self.obs_dim = rules.escape_room_obs_dim(n_agents)
+        #: ``[R]`` int64 M of every room along the first batch dim, or ``None``: every room's M
+        #: is :attr:`min_at_lever` (:meth:`set_room_min_at_lever`)
+        self.room_min_at_lever: torch.Tensor | None = None
+
+    def set_room_min_at_lever(self, values: Sequence[int] | None) -> None:
+        """Give every room along the first batch dim its own M (``None``: all rooms use ``min_at_lever``).
+
+        Rooms of one batch then play ER(N, M_r) side by side: the door of room ``r`` opens
+        when at least ``values[r]`` agents chose the lever (a packed trainer trains ER(4,2)
+        and ER(4,3) jobs as one batch this way). Every step's batch must then have
+        ``len(values)`` rows first (more batch dims may follow); anything else is an error.
+
+        Examples:
+            >>> import torch
+            >>> core = EscapeRoomCore(4, 2)
+            >>> core.set_room_min_at_lever([2, 3])
+            >>> s = core.initial_state(torch.Size([2]), torch.device("cpu"), None)
+            >>> _, out = core.step(s, torch.tensor([[0, 0, 2, 2]] * 2), torch.zeros(2, 4, 4))
+            >>> out.extras["door_open"].flatten().tolist()  # two at the lever: enough for M = 2 only
+            [True, False]
+        """
+        if values is None:
+            self.room_min_at_lever = None
+            return
+        if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
+            raise ValueError(f"room M values must be a non-empty sequence of ints, got {values!r}")
+        for m in values:
+            rules.validate_escape_room(self.n_agents, m)
+        self.room_min_at_lever = torch.tensor([int(m) for m in values], dtype=torch.int64)
+
+    def _min_at_lever_of(self, action: torch.Tensor) -> int | torch.Tensor:
+        """M of every room of ``action``'s batch ``[*B, N]``: an int, or ``[R, 1, ...]`` per room."""
+        ms = self.room_min_at_lever
+        if ms is None:
+            return self.min_at_lever
+        batch = action.shape[:-1]
+        if not batch or batch[0] != ms.shape[0]:
+            raise ValueError(
+                f"this core has an M for each of {ms.shape[0]} rooms along the first batch dim, "
+                f"got a batch of shape {list(batch)}"
+            )
+        if ms.device != action.device:
+            ms = self.room_min_at_lever = ms.to(action.device)
+        return ms.view(ms.shape[0], *([1] * (len(batch) - 1)))
 
     def initial_state(self, batch_shape, device, generator) -> State:
         """Every agent at the start (or, with ``randomize``, at a position drawn from ``generator``)."""
@@ -86,7 +130,7 @@ class EscapeRoomCore(GameCore):
 
     def step(self, state: State, action: torch.Tensor, incentive: torch.Tensor):
         """One step of the rules (moves, door, rewards); the incentives sent add to ``total_given``."""
-        out = rules.escape_room_step(state["position"], action, self.min_at_lever)
+        out = rules.escape_room_step(state["position"], action, self._min_at_lever_of(action))
         new_state = {
             "position": out.position,
             "total_given": state["total_given"] + rules.off_diagonal(incentive),
@@ -121,8 +165,18 @@ class EscapeRoomCore(GameCore):
 
     @property
     def optimum(self) -> float:
-        """Global optimum of the collective extrinsic return (docs/SCIENCE.md §1.3)."""
-        return rules.escape_room_optimum(self.n_agents, self.min_at_lever)
+        """Global optimum of the collective extrinsic return (docs/SCIENCE.md §1.3).
+
+        Rooms of different M (:meth:`set_room_min_at_lever`) have no one optimum: an error.
+        """
+        ms = self.room_min_at_lever
+        if ms is not None and len(set(ms.tolist())) > 1:
+            raise ValueError(
+                f"the rooms of this core have different M ({sorted(set(ms.tolist()))}): no one optimum; "
+                "use rules.escape_room_optimum(n_agents, M) per room"
+            )
+        m = self.min_at_lever if ms is None else int(ms[0])
+        return rules.escape_room_optimum(self.n_agents, m)
 
 
 class EscapeRoomEnv(SocialDilemmaEnv):

@@ -102,19 +102,24 @@ class EscapeRoomOutcome(NamedTuple):
     """``[*B]`` bool — the door was open and some agent is now at the door."""
 
 
-def escape_room_door_open(action: torch.Tensor, min_at_lever: int) -> torch.Tensor:
-    """``[*B]`` bool: the door opens iff at least ``min_at_lever`` agents chose the lever."""
+def escape_room_door_open(action: torch.Tensor, min_at_lever: int | torch.Tensor) -> torch.Tensor:
+    """``[*B]`` bool: the door opens iff at least ``min_at_lever`` agents chose the lever.
+
+    ``min_at_lever`` is an int, or an int tensor that broadcasts with ``[*B]`` (one M per room).
+    """
     return (action == LEVER).sum(-1) >= min_at_lever
 
 
-def escape_room_step(position: torch.Tensor, action: torch.Tensor, min_at_lever: int) -> EscapeRoomOutcome:
+def escape_room_step(
+    position: torch.Tensor, action: torch.Tensor, min_at_lever: int | torch.Tensor
+) -> EscapeRoomOutcome:
     """Apply one joint move of ER(N, M).
 
     Args:
         position: ``[*B, N]`` int64 positions before the step.
         action: ``[*B, N]`` int64 targets in {0, 1, 2} — for the abstract room the chosen
             actions, for the robot room the zones the robots actually reached.
-        min_at_lever: M.
+        min_at_lever: M (an int, or one per room: see :func:`escape_room_door_open`).
 
     Returns:
         An :class:`EscapeRoomOutcome`.

@@ -75,6 +75,12 @@ _ROW_ENTRIES = ("policy", "incentive", "opt_incentive", "opt_cost")
 #: :data:`PACKED_ALGORITHM_FIELDS`)
 PACKED_FIELDS = ("manipulation", "defence", "adversary", "seed", "n_seeds", "seeds")
 
+#: the ``env`` fields in which the jobs of one pack may differ when the game has a lever: the
+#: rooms of one batch may each have their own M (ER(4,2) and ER(4,3) jobs pack:
+#: :meth:`~pimbot_rl.envs.EscapeRoomCore.set_room_min_at_lever`), and ``name`` is only the
+#: preset's label. Every other env field (N, T, the options, ...) splits packs
+PACKED_ROOM_FIELDS = ("name", "min_at_lever")
+
 #: the ``algorithm`` fields in which the jobs of one pack may differ: numeric hyperparameters
 #: the learner takes per row. Every other algorithm field splits packs, the incentive update
 #: rule (``incentive_update``, ``lio`` vs ``lio_reference``) included: it is another code path,
@@ -130,6 +136,10 @@ def _packed_view(cfg: TrainConfig) -> dict[str, Any]:
     d = cfg.to_dict()
     for k in (*RUN_ONLY_FIELDS, *PACKED_FIELDS):
         d.pop(k, None)
+    env = d.get("env")
+    if isinstance(env, dict) and cfg.env.game_info.has_lever:
+        for k in PACKED_ROOM_FIELDS:
+            env.pop(k, None)
     algorithm = d.get("algorithm")
     if isinstance(algorithm, dict):
         for k in PACKED_ALGORITHM_FIELDS:
@@ -221,7 +231,9 @@ class PackedTrainer(Trainer):
                 raise ValueError(
                     f"{c.run_dir} cannot join the pack of {cfgs[0].run_dir}: they differ in "
                     f"{', '.join(diff)} (a pack shares everything but {', '.join(PACKED_FIELDS)}, "
-                    f"algorithm.{{{','.join(PACKED_ALGORITHM_FIELDS)}}} and the run-only fields)"
+                    f"algorithm.{{{','.join(PACKED_ALGORITHM_FIELDS)}}}, "
+                    f"env.{{{','.join(PACKED_ROOM_FIELDS)}}} in a game with a lever, and the "
+                    "run-only fields)"
                 )
         dirs = [str(Path(c.run_dir).absolute()) for c in cfgs]
         dup = sorted({d for d in dirs if dirs.count(d) > 1})
@@ -256,6 +268,9 @@ class PackedTrainer(Trainer):
         seeds = [s for j in self.jobs for s in j.seeds]
         algorithms = [j.cfg.algorithm for j in self.jobs for _ in j.seeds]
         self._build(engine, seeds, (act, learn), callbacks, algorithms)
+        room_ms = [j.cfg.env.min_at_lever for j in self.jobs for _ in j.seeds]
+        if len(set(room_ms)) > 1:  # ER(N, M) jobs of several M: each row's room has its job's M
+            self.core.set_room_min_at_lever(room_ms)
         self.run_dir = self.jobs[0].run_dir  # (the pack's own messages name its first job)
 
     # -------------------------------------------------------------- state

@@ -601,3 +601,55 @@ def test_unbatched_rollout_auto_resets(make):
     td = env.rollout(7, stay, break_when_any_done=False)  # truncated every 2 steps
     assert td.get(("next", keys.STEP_COUNT)).flatten().tolist() == [1, 2, 1, 2, 1, 2, 1]
     assert td.get(("next", keys.DONE)).flatten().tolist() == [False, True] * 3 + [False]
+
+
+@pytest.mark.parametrize("extra", [(), (3,)], ids=["rooms", "rooms_x_episodes"])
+def test_rooms_of_one_batch_with_their_own_m_step_as_each_room_alone(extra):
+    """ER(4, M_r) rooms side by side (a pack of ER(4,2) and ER(4,3) jobs) are each ER(4, M_r)."""
+    from pimbot_rl.envs.escape_room import EscapeRoomCore
+
+    ms = [1, 2, 3, 2, 3, 3]
+    g = torch.Generator().manual_seed(0)
+    mixed = EscapeRoomCore(4, 2)
+    mixed.set_room_min_at_lever(ms)
+    shape = torch.Size([len(ms), *extra])
+    state = mixed.initial_state(shape, torch.device("cpu"), None)
+    alone = {m: EscapeRoomCore(4, m) for m in set(ms)}
+    alone_states = [alone[m].initial_state(torch.Size(extra), torch.device("cpu"), None) for m in ms]
+    opened = set()
+    for _ in range(8):
+        action = torch.randint(0, 3, (*shape, 4), generator=g)
+        incentive = torch.rand((*shape, 4, 4), generator=g)
+        state, out = mixed.step(state, action, incentive)
+        for r, m in enumerate(ms):
+            alone_states[r], ref = alone[m].step(alone_states[r], action[r], incentive[r])
+            assert torch.equal(out.reward[r], ref.reward) and torch.equal(out.terminated[r], ref.terminated)
+            assert torch.equal(out.extras[keys.DOOR_OPEN][r], ref.extras[keys.DOOR_OPEN])
+            opened |= {(m, bool(o)) for o in ref.extras[keys.DOOR_OPEN].flatten()}
+    assert {(3, True), (3, False), (1, True)} <= opened  # the rooms' own thresholds were exercised
+    # back to one M for every room
+    mixed.set_room_min_at_lever(None)
+    assert mixed.optimum == rules.escape_room_optimum(4, 2)
+
+
+def test_per_room_m_is_checked_and_has_no_single_optimum():
+    from pimbot_rl.envs.escape_room import EscapeRoomCore
+
+    core = EscapeRoomCore(4, 2)
+    for bad, match in (
+        ([2, 4], "min_at_lever must be < n_agents"),
+        ([0], ">= 1"),
+        ([], "non-empty"),
+        ("23", "non-empty"),
+        ([2.5], "must be an int"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            core.set_room_min_at_lever(bad)
+    core.set_room_min_at_lever([2, 3])
+    with pytest.raises(ValueError, match="different M"):
+        _ = core.optimum
+    state = core.initial_state(torch.Size([3]), torch.device("cpu"), None)
+    with pytest.raises(ValueError, match="an M for each of 2 rooms"):
+        core.step(state, torch.zeros(3, 4, dtype=torch.long), torch.zeros(3, 4, 4))
+    core.set_room_min_at_lever([3, 3])
+    assert core.optimum == rules.escape_room_optimum(4, 3)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -110,6 +111,34 @@ def test_coupled_four_agent_jobs_pack(tmp_path):
         alone = dataclasses.replace(c, run_dir=str(tmp_path / "a" / c.manipulation["name"]))
         Trainer(alone).train()
         _same_run(c, alone)
+
+
+def test_rooms_of_another_m_pack_and_each_job_is_the_job_alone(tmp_path):
+    """ER(4,2) and ER(4,3) jobs train as one pack, each row in its own job's room (one M per row)."""
+    cfgs = []
+    for i, (m, room) in enumerate((("none", 2), ("fake_incentive", 3), ("reverse_policy", 2), ("none", 3))):
+        c = _cfg(tmp_path / "p", f"{room}-{m}", [i, 7], m, episodes=30, eval_every=15, checkpoint_every=30)
+        c.env = EnvConfig(name=f"er_4_{room}", n_agents=4, min_at_lever=room)
+        cfgs.append(c.validate())
+    assert len(group_jobs(cfgs)) == 1
+    assert pack_key(cfgs[0]) != pack_key(
+        dataclasses.replace(cfgs[0], env=EnvConfig(name="er_3_2", n_agents=3, min_at_lever=2))
+    )
+    PackedTrainer(cfgs).train()
+    for c in cfgs:
+        alone = dataclasses.replace(c, run_dir=str(tmp_path / "a" / Path(c.run_dir).name))
+        Trainer(alone).train()
+        _same_run(c, alone)
+        assert (
+            load_checkpoint(f"{c.run_dir}/checkpoint.pt")["config"]["env"]["min_at_lever"]
+            == c.env.min_at_lever
+        )
+    # the rooms really differ: the same seeds and condition give another run in the other room
+    other = dataclasses.replace(
+        cfgs[0], env=EnvConfig(name="er_4_3", n_agents=4, min_at_lever=3), run_dir=str(tmp_path / "o")
+    )
+    Trainer(other).train()
+    assert not _csv(other).equals(_csv(cfgs[0]))
 
 
 def test_checkpoints_resume_across_packing(tmp_path):
