@@ -61,26 +61,38 @@ def _resume_episode(cfg) -> int:
     return int(ep) if isinstance(ep, int) else -1  # unknown: a pack of its own
 
 
+#: the fixed cost of a pack's process (seconds): start-up, building, the last evaluation
+PACK_START_S = 10.0
+
+
 def _cost(cfgs: Sequence[Any]) -> float:
     """The estimated wall time of a pack (seconds on one core of the 2-core machine it was measured on).
 
-    An iteration costs a fixed part, a part per row and a part per job (each job's transforms
-    run on its own rows: a pack of many small jobs pays for each), scaled by the room's agents,
-    the learner and the game. Calibrated on the full grid (``reproduce --algorithm lio``, 2
-    cores): ER(2,1) 6.4 ms per iteration for 1 job × 10 rows, 17 ms for 1 × 100 and 45 ms for
-    18 × 180; ER(4,2) 36 ms for 5 × 50; the IPD and independent PG about half of ER(2,1).
-    Only the ratios between packs matter (:func:`plan_packs`).
+    An iteration costs a fixed part (the per-call overhead of one LIO or PG iteration, the
+    same for every room), a part per row (growing as N^1.6: the agents' networks and the N²
+    incentive matrix) and a part per job (each job's transforms run on its own rows, and a pack of many
+    small jobs pays for each). A pack's process also pays :data:`PACK_START_S` once.
+    Calibrated on the lio grid's packs (``PackedTrainer.iteration``, CPU ms, one thread, 2026-12
+    VM): ER(2,1) 11.6 ms for 1 job × 10 rows, 14.3 for 1 × 50, 29 for 9 × 90 and 52 for
+    18 × 180; ER(4,x) 13 for 1 × 10, 23 for 1 × 50, 33 for 5 × 50 and 55 for 10 × 100; the
+    IPD 10 for 1 × 10 and 15 for 5 × 50; independent PG on ER(2,1) 3.3 for 1 × 10 and 5.2 for
+    1 × 50. The coupled update of ``lio_reference`` at N > 2 (N sequential ``create_graph``
+    lookaheads) counts 2.3× (measured on an earlier calibration). Only the ratios between
+    packs matter (:func:`plan_packs`).
     """
     c = cfgs[0]
     rows = sum(len(x.seed_list) for x in cfgs)
     n = c.env.n_agents
-    scale = (n / 2) ** 1.2
-    if c.algorithm.name == "lio" and c.algorithm.incentive_update == "coupled" and n > 2:
-        scale *= 2.3  # N sequential create_graph lookaheads
-    if c.algorithm.name != "lio" or c.env.kind == "ipd":
-        scale *= 0.5
-    ms = scale * (4.1 + 0.118 * rows + 1.09 * len(cfgs))
-    return c.episodes * ms / 1e3
+    if c.algorithm.name == "lio":
+        fixed, per_row, per_job = 9.4, 0.068 * (n / 2) ** 1.6, 1.5 * (n / 2) ** 0.55
+        if c.algorithm.incentive_update == "coupled" and n > 2:
+            fixed, per_row, per_job = 2.3 * fixed, 2.3 * per_row, 2.3 * per_job
+    else:
+        fixed, per_row, per_job = 3.0, 0.05 * (n / 2) ** 1.6, 1.0 * (n / 2) ** 0.55
+    if c.env.kind == "ipd":  # its networks are a quarter of the Escape Room's
+        fixed, per_row, per_job = 0.9 * fixed, 0.3 * per_row, 0.8 * per_job
+    ms = fixed + per_row * rows + per_job * len(cfgs)
+    return PACK_START_S + c.episodes * ms / 1e3
 
 
 def makespan(packs: Sequence[Pack], workers: int) -> float:

@@ -7,6 +7,7 @@ here: the launcher composes, packs, skips and fails jobs as Hydra's other launch
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -105,7 +106,8 @@ def test_plan_packs_keeps_rooms_and_resume_episodes_apart(tmp_path):
     assert sorted(len(p.cfgs) for p in plan_packs([cfgs[0], *other])) == [1, 1, 1]
     packs = plan_packs(cfgs)
     assert sorted(len(p.cfgs) for p in packs) == [1, 1, 2]
-    assert packs[0].cfgs[0].env.name == "er_4_2"  # longest first
+    assert [p.cost for p in packs] == sorted((p.cost for p in packs), reverse=True)  # longest first
+    assert {c.env.name for c in packs[0].cfgs} == {"er_2_1"}  # two jobs cost more than one
     small = plan_packs(cfgs[:2], max_rows=2)  # 4 rows, at most 2 per pack
     assert [len(p.cfgs) for p in small] == [1, 1]
     # two cores, one pack of two jobs: halved so that both cores train
@@ -117,7 +119,8 @@ def test_plan_packs_splits_a_pack_only_where_that_shortens_the_plan(tmp_path):
     from pimbot_rl.experiments.packing import makespan
 
     def cfg(i, *ov):
-        return compose_config([*TINY, "n_seeds=10", f"run_dir={tmp_path / str(i)}", *ov])
+        # the grid's length (nothing trains here): a pack's start-up cost is small beside it
+        return compose_config([*TINY, "n_seeds=10", "episodes=25000", f"run_dir={tmp_path / str(i)}", *ov])
 
     # the paper grid's shape: one room with many jobs, two 4-agent rooms with few, one small job
     er21 = [cfg(i, f"seed={10 * i}") for i in range(18)]
@@ -125,15 +128,22 @@ def test_plan_packs_splits_a_pack_only_where_that_shortens_the_plan(tmp_path):
     pg = [cfg(200, "algorithm=pg")]
     cfgs = [*er21, *er4, *pg]
     one = plan_packs(cfgs, workers=1)
-    assert sorted(len(p.cfgs) for p in one) == [1, 4, 4, 18]  # one core: nothing to gain from a split
+    # one core: nothing to gain from a split; ER(4,2) and ER(4,3) are one pack (one M per row)
+    assert sorted(len(p.cfgs) for p in one) == [1, 8, 18]
+    # two cores: the two big packs already keep both busy, so neither is split
     two = plan_packs(cfgs, workers=2)
-    assert makespan(two, 2) < makespan(one, 2)  # the split plan finishes sooner on two cores
-    assert sum(len(p.cfgs) for p in two) == len(cfgs)
-    assert sorted(c.run_dir for p in two for c in p.cfgs) == sorted(c.run_dir for c in cfgs)
-    assert all(len({p2.env.name for p2 in p.cfgs}) == 1 for p in two)  # rooms never mix
+    assert sorted(len(p.cfgs) for p in two) == [1, 8, 18]
+    assert all(len({c.env.n_agents for c in p.cfgs}) == 1 for p in two)  # N never mixes
+    # without the 4-agent rooms, the one big pack would leave a core idle: it is split
+    lone = plan_packs([*er21, *pg], workers=2)
+    assert makespan(lone, 2) < makespan(plan_packs([*er21, *pg], workers=1), 2)
+    assert sorted(c.run_dir for p in lone for c in p.cfgs) == sorted(c.run_dir for c in [*er21, *pg])
     # costliest first, and no pack was split that a core could not use
-    assert [p.cost for p in two] == sorted((p.cost for p in two), reverse=True)
-    assert len(two) <= len(one) + 3
+    assert [p.cost for p in lone] == sorted((p.cost for p in lone), reverse=True)
+    assert len(lone) <= 2 + 3
     # many cores: every room is spread over them
     many = plan_packs(cfgs, workers=16)
     assert makespan(many, 16) < makespan(two, 2) and max(len(p.cfgs) for p in many) < 18
+    # short jobs: a split would pay a process's start-up for little, so nothing is split
+    short = [dataclasses.replace(c, episodes=20) for c in cfgs]
+    assert sorted(len(p.cfgs) for p in plan_packs(short, workers=2)) == [1, 8, 18]
