@@ -3,9 +3,12 @@
 Seeds are already a batch dimension: the cost of an iteration is per torch call, not per
 row. A :class:`PackedTrainer` adds *condition groups* to the same dimension. It trains the
 jobs of a grid or a sweep that share one room, one learner and one set of network shapes
-(everything but their condition, their seeds and their numeric hyperparameters,
-:func:`pack_key`) as consecutive row blocks of one batch:
+(everything but their condition, their seeds, their numeric hyperparameters and, in a game
+with a lever, the room's M: :func:`pack_key`) as consecutive row blocks of one batch:
 
+* every row plays its own job's room: jobs of ER(N, M) with different M (ER(4,2) and ER(4,3))
+  share the batch, each room with its job's M
+  (:meth:`~pimbot_rl.envs.EscapeRoomCore.set_room_min_at_lever`);
 * every job keeps its own seeds, manipulation, defence and adversary. Its transforms are
   built exactly as for the job alone and wrapped in a
   :class:`~pimbot_rl.transforms.groups.RowGroup` that applies them to the job's rows only;
@@ -102,8 +105,9 @@ def unpackable_reason(cfg: TrainConfig) -> str | None:
 def pack_key(cfg: TrainConfig) -> str:
     """Jobs with equal keys can train in one process (a string; equal = same pack).
 
-    Everything but :data:`PACKED_FIELDS`, ``algorithm.`` :data:`PACKED_ALGORITHM_FIELDS` and
-    the run-only fields must agree (the room, the episodes, ``gamma``, the algorithm and its
+    Everything but :data:`PACKED_FIELDS`, ``algorithm.`` :data:`PACKED_ALGORITHM_FIELDS`,
+    ``env.`` :data:`PACKED_ROOM_FIELDS` (in a game with a lever) and the run-only fields must
+    agree (the rest of the room, the episodes, ``gamma``, the algorithm and its
     incentive update rule, the network sizes, ...); a job that :func:`unpackable_reason`
     refuses gets a key of its own (its run directory).
 

@@ -198,6 +198,23 @@ def test_planar_rooms_of_a_batch_are_exactly_the_rooms_alone():
             assert torch.equal(out.extras[keys.COLLIDED][0], collided[room])
 
 
+def test_robot_rooms_of_one_batch_open_their_doors_by_their_own_m():
+    """The robot room applies the abstract room's rules, per-room M included (a packed ER(4,2) + ER(4,3))."""
+    actions = [[0, 0, 2, 2], [0, 0, 0, 2]]
+    mixed = BulletEscapeRoomCore(4, 2, physics="planar")
+    mixed.set_room_min_at_lever([2, 3, 3])
+    state = mixed.reset(None, None, CPU, None, torch.Size([3]))
+    opened = []
+    for a in actions:
+        state, out = mixed.step(state, torch.tensor([a] * 3), torch.zeros(3, 4, 4))
+        opened.append(out.extras[keys.DOOR_OPEN].flatten().tolist())
+        for room, m in enumerate((2, 3, 3)):
+            assert bool(out.extras[keys.DOOR_OPEN][room]) == (a.count(0) >= m)
+            # the robots that reached the door leave through it only where it opened
+            assert (out.reward[room] == 10.0).any().item() == (a.count(0) >= m)
+    assert opened == [[True, False, False], [True, True, True]]
+
+
 def test_a_move_costs_the_work_of_starting_and_stopping_and_ends_at_the_slot():
     core = BulletEscapeRoomCore(2, 1, physics="planar")
     state = core.reset(None, None, CPU, None, torch.Size([1]))
