@@ -169,14 +169,13 @@ class EscapeRoomCore(GameCore):
 
         Rooms of different M (:meth:`set_room_min_at_lever`) have no one optimum: an error.
         """
-        ms = self.room_min_at_lever
-        if ms is not None and len(set(ms.tolist())) > 1:
+        ms = {self.min_at_lever} if self.room_min_at_lever is None else set(self.room_min_at_lever.tolist())
+        if len(ms) > 1:
             raise ValueError(
-                f"the rooms of this core have different M ({sorted(set(ms.tolist()))}): no one optimum; "
+                f"the rooms of this core have different M ({sorted(ms)}): no one optimum; "
                 "use rules.escape_room_optimum(n_agents, M) per room"
             )
-        m = self.min_at_lever if ms is None else int(ms[0])
-        return rules.escape_room_optimum(self.n_agents, m)
+        return rules.escape_room_optimum(self.n_agents, ms.pop())
 
 
 class EscapeRoomEnv(SocialDilemmaEnv):
