@@ -102,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         known = []
         for module, name in (
             ("config", "ConfigError"),
-            ("io", "CheckpointError"),
+            ("io", "RunFileError"),
             ("trainer", "RunDirExistsError"),
         ):
             mod = sys.modules.get(f"pimbot_rl.trainers.{module}")

@@ -53,7 +53,15 @@ hydra:
     # one directory per job named by its overrides (e.g. algorithm.lr_actor=0.001,seed=1): stable
     # when a sweep is re-launched with more values; hydra.sweep.subdir=${hydra.job.num} numbers them
     subdir: ${hydra.job.override_dirname}
-  output_subdir: .hydra
+  # Hydra's record of a job (.hydra/{config,hydra,overrides}.yaml) is written by the task once the
+  # run directory accepted the run, not by Hydra before it (a refused command writes nothing into
+  # an existing run): pimbot_rl.experiments.task.record_hydra_files
+  output_subdir: null
+  job_logging:
+    handlers:
+      file:
+        # the job's log file (RUN_DIR/cli.log) is made at the first line logged, not at start-up
+        delay: true
   job:
     chdir: false
     config:

@@ -11,7 +11,15 @@ became of every job. ``reproduce`` (its default launcher) and the Hydra launcher
 
 A pack's process is ``python -m pimbot_rl.experiments.packing PACK.json``: it trains the
 configs listed in the file and writes ``PACK.result.json``. Every job keeps its own run
-directory; the pack's log is ``<log_dir>/pack_<k>.log``.
+directory; the pack's log is ``<log_dir>/pack_<k>.log`` (each launch appends to it).
+
+**The plan is recorded.** ``<log_dir>/plan.json`` holds every pack's jobs in row order (run
+directories relative to ``log_dir``). A re-launch after a kill trains the unfinished jobs in
+exactly those packs again, whatever the number of workers or ``max_rows`` now: a job's floats
+depend on the batch it shares (docs/SWEEPS.md), so only the same packs give the
+uninterrupted run's ``eval.csv``. A job that failed on its own (status ``failed``) leaves its
+recorded pack, as it left it when it failed; jobs new to the sweep are planned among
+themselves and added to the record. A damaged ``plan.json`` is an error that names it.
 """
 
 from __future__ import annotations
@@ -33,12 +41,21 @@ from typing import Any
 DEFAULT_MAX_ROWS = 200
 
 
+#: the file of ``log_dir`` that records the packs of a sweep (:func:`run_packs`)
+PLAN_FILE = "plan.json"
+
+
+class PlanError(RuntimeError):
+    """A sweep's recorded plan (``plan.json``) cannot be read; the message names the file."""
+
+
 @dataclass
 class Pack:
-    """Jobs (configs, with their run dirs) that train in one process."""
+    """Jobs (configs, with their run dirs) that train in one process; ``id`` names its files."""
 
     cfgs: list[Any]
     cost: float
+    id: int = -1
 
     @property
     def rows(self) -> int:
@@ -47,18 +64,20 @@ class Pack:
 
 
 def _resume_episode(cfg) -> int:
-    """The episode ``cfg``'s run resumes from (0 for a fresh one), from its ``status.json``."""
-    from pimbot_rl.trainers.io import read_status
+    """The episode ``cfg``'s run resumes from (0 for a fresh one), read from its checkpoint.
 
-    run_dir = Path(cfg.run_dir)
-    if not cfg.resume or not (run_dir / "checkpoint.pt").exists():
+    -1 when the checkpoint cannot be read: the job then gets a pack of its own, where the
+    trainer reports what is wrong with it.
+    """
+    from pimbot_rl.trainers.io import CheckpointError, load_checkpoint
+
+    ckpt = Path(cfg.run_dir) / "checkpoint.pt"
+    if not cfg.resume or not ckpt.exists():
         return 0
     try:
-        status = read_status(run_dir) or {}
-    except (OSError, ValueError):
-        status = {}
-    ep = status.get("last_checkpoint_episode")
-    return int(ep) if isinstance(ep, int) else -1  # unknown: a pack of its own
+        return int(load_checkpoint(ckpt)["episode"])
+    except (CheckpointError, KeyError, TypeError, ValueError):
+        return -1
 
 
 #: the fixed cost of a pack's process (seconds): start-up, building, the last evaluation
@@ -158,6 +177,86 @@ def plan_packs(cfgs: Sequence[Any], max_rows: int = DEFAULT_MAX_ROWS, workers: i
     return packs
 
 
+def _plan_key(cfg, log_dir: Path) -> str:
+    """A job's name in ``plan.json``: its run directory relative to ``log_dir`` (the sweep may move)."""
+    return os.path.relpath(Path(cfg.run_dir).absolute(), log_dir.absolute())
+
+
+def read_plan(path: Path) -> list[tuple[int, list[str]]]:
+    """The packs recorded in ``path`` as ``(id, [job key, ...])``; empty if there is no record.
+
+    Raises:
+        PlanError: the file exists but is not a plan written by :func:`run_packs`.
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return []
+    except (OSError, UnicodeDecodeError) as err:
+        raise PlanError(f"{path} could not be read ({err}); delete it to plan the packs anew") from None
+    try:
+        data = json.loads(text)
+        packs = [(int(p["id"]), [str(j) for j in p["jobs"]]) for p in data["packs"]]
+        if data.get("format") != 1 or any(not isinstance(p["jobs"], list) for p in data["packs"]):
+            raise ValueError("unknown format")
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        raise PlanError(
+            f"{path} is damaged ({type(err).__name__}: {err}); delete it to plan the packs anew (the "
+            "re-launched jobs may then share other batches than before, and so differ from an "
+            "uninterrupted run in the float rounding)"
+        ) from None
+    return packs
+
+
+def _write_plan(path: Path, packs: Sequence[tuple[int, list[str]]]) -> None:
+    from pimbot_rl.runfiles import atomic_write_text
+
+    doc = {"format": 1, "packs": [{"id": k, "jobs": jobs} for k, jobs in packs]}
+    atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
+
+
+def _failed_alone(cfg) -> bool:
+    """Whether the job's own run failed (it leaves its recorded pack, as it did when it failed)."""
+    from pimbot_rl.runfiles import read_status
+
+    return (read_status(cfg.run_dir) or {}).get("status") == "failed"
+
+
+def replay_plan(
+    cfgs: Sequence[Any],
+    recorded: Sequence[tuple[int, list[str]]],
+    log_dir: Path,
+    max_rows: int = DEFAULT_MAX_ROWS,
+    workers: int = 1,
+) -> tuple[list[Pack], list[tuple[int, list[str]]]]:
+    """The packs of ``cfgs``: the ``recorded`` ones first (their jobs among ``cfgs``), then new ones.
+
+    Returns the packs to train (costliest first) and the record to keep (``recorded`` with the
+    new packs appended). A recorded pack keeps its jobs' order (their rows); a job whose own run
+    failed, or which no longer shares the pack's key (its config changed), is planned anew.
+    """
+    from pimbot_rl.trainers.packed import pack_key
+
+    by_key = {_plan_key(c, log_dir): c for c in cfgs}
+    used: set[str] = set()
+    packs: list[Pack] = []
+    for pid, jobs in recorded:
+        members = [by_key[j] for j in jobs if j in by_key and j not in used and not _failed_alone(by_key[j])]
+        if not members:
+            continue
+        same = [c for c in members if pack_key(c) == pack_key(members[0])]
+        packs.append(Pack(same, _cost(same), pid))
+        used.update(_plan_key(c, log_dir) for c in same)
+    rest = [c for k, c in by_key.items() if k not in used]
+    record = [(pid, list(jobs)) for pid, jobs in recorded]
+    next_id = max((pid for pid, _ in recorded), default=-1) + 1
+    for p in plan_packs(rest, max_rows, workers):
+        p.id, next_id = next_id, next_id + 1
+        record.append((p.id, [_plan_key(c, log_dir) for c in p.cfgs]))
+        packs.append(p)
+    return sorted(packs, key=lambda p: -p.cost), record
+
+
 def run_packs(
     cfgs: Sequence[Any],
     log_dir: Path,
@@ -168,19 +267,32 @@ def run_packs(
 ) -> dict[str, dict[str, Any]]:
     """Train ``cfgs`` as packs in up to ``workers`` processes (default: one per core).
 
+    The packs are those recorded in ``log_dir/plan.json`` for the jobs it knows (a re-launch
+    trains every job in its first launch's pack), planned (:func:`plan_packs`) for the others.
+
     Returns ``{run_dir: {"status": "complete" | "failed", "wall_s": ..., "pack": k, ...}}``.
+
+    Raises:
+        PlanError: ``log_dir/plan.json`` is damaged.
     """
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     workers = workers or max(1, os.cpu_count() or 1)
-    packs = plan_packs(cfgs, max_rows, workers)
+    plan_path = log_dir / PLAN_FILE
+    recorded = read_plan(plan_path)
+    packs, record = replay_plan(cfgs, recorded, log_dir, max_rows, workers)
+    if record != recorded:
+        _write_plan(plan_path, record)
+    recorded_ids = {pid for pid, _ in recorded}
+    replayed = sum(p.id in recorded_ids for p in packs)
     echo(
         f"{len(cfgs)} job(s) in {len(packs)} pack(s) of {', '.join(str(len(p.cfgs)) for p in packs)} "
         f"job(s), {workers} at a time"
+        + (f" ({replayed} pack(s) as recorded in {log_dir.name}/{PLAN_FILE})" if replayed else "")
     )
     results: dict[str, dict[str, Any]] = {}
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(_run_pack, k, p, log_dir): (k, p) for k, p in enumerate(packs)}
+        futures = {pool.submit(_run_pack, p.id, p, log_dir): (p.id, p) for p in packs}
         for fut in as_completed(futures):
             k, pack = futures[fut]
             res = fut.result()
@@ -202,8 +314,13 @@ def _run_pack(k: int, pack: Pack, log_dir: Path) -> dict[str, dict[str, Any]]:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", WANDB_MODE="offline")
     cmd = [sys.executable, "-m", "pimbot_rl.experiments.packing", str(spec)]
     t0 = time.perf_counter()
-    with open(log_dir / f"pack_{k}.log", "w") as log:
-        log.write(" ".join(cmd) + "\n" + "".join(f"  job {c.run_dir}\n" for c in pack.cfgs))
+    with open(log_dir / f"pack_{k}.log", "a") as log:  # a re-launch's log follows the first's
+        log.write(
+            f"=== {time.strftime('%Y-%m-%d %H:%M:%S')}: "
+            + " ".join(cmd)
+            + "\n"
+            + "".join(f"  job {c.run_dir}\n" for c in pack.cfgs)
+        )
         log.flush()
         proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
     wall = time.perf_counter() - t0
@@ -215,12 +332,23 @@ def _run_pack(k: int, pack: Pack, log_dir: Path) -> dict[str, dict[str, Any]]:
     for c in pack.cfgs:
         r = done.get(str(c.run_dir))
         if r is None:
-            r = {
-                "status": "failed",
-                "error": f"the pack's process exited {proc.returncode} (see pack_{k}.log)",
-            }
+            how = (
+                f"was killed by {_signal_name(-proc.returncode)}"
+                if proc.returncode < 0
+                else f"exited {proc.returncode}"
+            )
+            r = {"status": "failed", "error": f"the pack's process {how} (see pack_{k}.log)"}
         results[str(c.run_dir)] = {**r, "wall_s": wall, "pack": k, "pack_jobs": len(pack.cfgs)}
     return results
+
+
+def _signal_name(signum: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -65,7 +65,7 @@ def train_task(cfg) -> dict:
     (Hydra reports them once the other jobs have run); see the module docstring.
     """
     from pimbot_rl.trainers import ConfigError, TrainConfig, Trainer
-    from pimbot_rl.trainers.io import CheckpointError
+    from pimbot_rl.trainers.io import RunFileError
     from pimbot_rl.trainers.trainer import RunDirExistsError
 
     multirun = in_multirun()
@@ -73,6 +73,8 @@ def train_task(cfg) -> dict:
 
     def fail_job(message: str, record: bool = True) -> None:
         if multirun:
+            if record and job_dir is not None and not holds_run(job_dir):
+                record_hydra_files(cfg)  # a job that never trained is still listed (aggregate)
             job_failed(message, job_dir if record else None)
         fail(message)
 
@@ -82,14 +84,16 @@ def train_task(cfg) -> dict:
         tcfg = TrainConfig.from_dict(container).validate()
         if multirun and prepare_job(tcfg) == "skip":
             return skipped(tcfg)
-        trainer = Trainer(tcfg)
+        # Hydra's record of the job (.hydra/) is written once the run directory accepted the run:
+        # a refused command writes nothing into an existing run
+        trainer = Trainer(tcfg, callbacks=[_hydra_record_callback(cfg)])
     except (ConfigError, ValueError) as err:
         fail_job(str(err))
     except SweepJobError as err:  # the run directory holds another (or a live) run
         fail_job(str(err), record=False)
     try:
         result = trainer.train()
-    except (RunDirExistsError, CheckpointError) as err:
+    except (RunDirExistsError, RunFileError) as err:
         fail_job(str(err))
     except KeyboardInterrupt as err:
         print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
@@ -99,6 +103,50 @@ def train_task(cfg) -> dict:
         raise
     print_summary(result, tcfg)
     return {"status": "complete", "run_dir": result["run_dir"], "wall_s": result["wall_time_s"]}
+
+
+#: where a job's Hydra record goes in its output directory (``hydra.output_subdir`` is null in
+#: ``configs/config.yaml``: Hydra would write it before the task could refuse the run directory)
+HYDRA_SUBDIR = ".hydra"
+
+
+def holds_run(run_dir: str | os.PathLike) -> bool:
+    """Whether ``run_dir`` holds (part of) a run: one of its run files."""
+    return any((Path(run_dir) / p).exists() for p in _RUN_FILES)
+
+
+def record_hydra_files(task_cfg, hydra_cfg=None, overrides=None, out_dir=None) -> None:
+    """Write the job's ``.hydra/{config,hydra,overrides}.yaml`` as Hydra's ``run_job`` writes them.
+
+    By default from the running Hydra job (its config, ``HydraConfig`` and task overrides, into
+    its output directory); outside Hydra, nothing.
+    """
+    from hydra.core.utils import _save_config
+    from omegaconf import OmegaConf
+
+    if hydra_cfg is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        if not HydraConfig.initialized():
+            return
+        hydra_cfg = HydraConfig.instance().cfg
+        overrides = list(hydra_cfg.hydra.overrides.task)
+        out_dir = hydra_cfg.hydra.runtime.output_dir
+    out = Path(str(out_dir)) / HYDRA_SUBDIR
+    _save_config(task_cfg, "config.yaml", out)
+    _save_config(hydra_cfg, "hydra.yaml", out)
+    _save_config(OmegaConf.create(list(overrides or [])), "overrides.yaml", out)
+
+
+def _hydra_record_callback(task_cfg):
+    """A trainer callback that writes the job's Hydra record once the run directory is open."""
+    from pimbot_rl.trainers.callbacks import Callback
+
+    class HydraRecord(Callback):
+        def on_setup(self, trainer) -> None:
+            record_hydra_files(task_cfg)
+
+    return HydraRecord()
 
 
 def print_summary(result: dict, cfg) -> None:
@@ -322,7 +370,7 @@ def job_failed(message: str, run_dir: str | os.PathLike | None = None) -> None:
     that ``pimbot-rl aggregate`` lists the job as failed instead of as never started.
     """
     print(f"pimbot-rl: error: {message}", file=sys.stderr, flush=True)
-    if run_dir is not None and not (Path(run_dir) / "status.json").exists():
+    if run_dir is not None and not holds_run(run_dir):
         from pimbot_rl.trainers.io import write_status
 
         try:

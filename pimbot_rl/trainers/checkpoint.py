@@ -67,6 +67,7 @@ def trainer_state(trainer: Trainer) -> dict[str, Any]:
         "generator": trainer.generator.get_state(),
         "transforms": [t.state_dict() for t in trainer.transforms],
         "last_eval": dict(trainer.last_eval),
+        "eval_csv": None if trainer.eval_csv is None else trainer.eval_csv.record.to_dict(),
     }
 
 

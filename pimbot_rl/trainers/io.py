@@ -1,10 +1,8 @@
-"""Crash-safe files of a run: atomic checkpoints, append-only CSV without torn rows, status.
+"""Crash-safe files of a run: atomic checkpoints loaded safely, the run lock; and the rest re-exported.
 
-* :func:`atomic_write_bytes` writes to a temporary file in the same directory, fsyncs it and
-  renames it over the target, so a reader (or a resumed run) sees the old or the new file,
-  never half of one.
-* :class:`EvalCSV` appends whole rows with one ``write`` + ``flush`` + ``fsync`` and, when a
-  run resumes, drops a torn last line and every row past the checkpoint.
+* :func:`save_checkpoint` writes atomically (:func:`~pimbot_rl.runfiles.atomic_write_bytes`:
+  temp file in the same directory, fsync, rename), so a reader (or a resumed run) sees the old
+  or the new file, never half of one.
 * :func:`load_checkpoint` uses ``torch.load(weights_only=True)`` — no code is ever executed —
   after checking that the file is a torch zip archive whose members all pass their CRC32
   check (a flipped bit is an error, never a silently different parameter), and turns any
@@ -12,66 +10,63 @@
 * :class:`RunLock` is an advisory ``flock`` on ``run_dir/.lock`` held while a run trains, so a
   second process can never write into (or delete) a run that is still going; the kernel
   releases it when the process dies, even by SIGKILL.
+* ``eval.csv`` (:class:`EvalCSV`, with its integrity record) and ``status.json`` are written by
+  :mod:`pimbot_rl.runfiles` (torch-free, so that readers of runs need no torch) and re-exported
+  here.
 """
 
 from __future__ import annotations
 
-import csv
 import errno
 import io
-import json
 import os
 import re
 import socket
-import tempfile
 import time
 import warnings
 import zipfile
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from pimbot_rl.runfiles import (
+    CheckpointError,
+    EvalCSV,
+    EvalFileError,
+    EvalRecord,
+    RunFileError,
+    atomic_write_bytes,
+    atomic_write_text,
+    fsync_dir,
+    read_status,
+    read_status_file,
+    write_status,
+)
 from pimbot_rl.utils import git_commit
 
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CheckpointError",
+    "EvalCSV",
+    "EvalFileError",
+    "EvalRecord",
+    "RunFileError",
+    "RunLock",
+    "RunLockedError",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "fsync_dir",
+    "load_checkpoint",
+    "read_status",
+    "read_status_file",
+    "remove_stale_temp_files",
+    "run_metadata",
+    "save_checkpoint",
+    "write_status",
+]
+
 CHECKPOINT_FORMAT = 1
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, truncated, corrupt, foreign or from an incompatible run."""
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same dir + fsync + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:  # make the rename itself durable
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:  # pragma: no cover - some filesystems refuse fsync on directories
-        pass
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
@@ -164,95 +159,6 @@ def _torch_load_reason(err: BaseException) -> str:
     return f"{type(err).__name__}: {_first_line(err)}"
 
 
-class EvalCSV:
-    """The long-format ``eval.csv`` of a run: one row per (evaluation episode, seed).
-
-    Args:
-        path: the CSV file.
-        columns: column names (the header).
-        resume_episode: when resuming, keep only rows with ``episode <= resume_episode`` (and
-            drop a torn last line); ``None`` starts a new file. A resumed file whose header is
-            a prefix of ``columns`` (a run started by a version with fewer metrics) keeps its
-            header, so upgrading never breaks a resume.
-    """
-
-    def __init__(self, path: str | os.PathLike, columns: Sequence[str], resume_episode: int | None = None):
-        self.path = Path(path)
-        self.columns = list(columns)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if resume_episode is not None and self.path.exists():
-            self._truncate(resume_episode)
-        else:
-            atomic_write_text(self.path, ",".join(self.columns) + "\n")
-
-    def _truncate(self, episode: int) -> None:
-        text = self.path.read_text(encoding="utf-8")
-        if not text.strip():  # nothing was ever appended: start from a fresh header
-            atomic_write_text(self.path, ",".join(self.columns) + "\n")
-            return
-        lines = text.split("\n")
-        saved = lines[0].split(",")
-        if len(saved) < len(self.columns) and self.columns[: len(saved)] == saved:
-            # written by a version that had fewer (trailing) columns: the run keeps its header
-            self.columns = saved
-        if saved != self.columns:
-            raise CheckpointError(
-                f"{self.path} has columns {lines[0]!r}, expected {self.columns}; "
-                "it belongs to a different configuration"
-            )
-        kept = [lines[0]]
-        ep_idx = self.columns.index("episode")
-        complete = lines[1:-1] if not text.endswith("\n") else lines[1:]
-        for line in complete:
-            if not line:
-                continue
-            fields = line.split(",")
-            if len(fields) != len(self.columns):
-                continue  # torn row
-            try:
-                row_episode = int(float(fields[ep_idx]))
-            except ValueError:
-                continue  # a damaged row: it is recomputed
-            if row_episode <= episode:
-                kept.append(line)
-        atomic_write_text(self.path, "\n".join(kept) + "\n")
-
-    def append(self, rows: Sequence[dict[str, Any]]) -> None:
-        """Append complete rows with a single write, then flush and fsync.
-
-        A short write is continued; if the write fails (disk full, ...) the file is cut back
-        to its previous length, so it never ends with (or later contains) a torn row.
-        """
-        buf = io.StringIO()
-        writer = csv.writer(buf, lineterminator="\n")
-        for row in rows:
-            writer.writerow([_fmt(row.get(c, float("nan"))) for c in self.columns])
-        data = buf.getvalue().encode("utf-8")
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
-        try:
-            size = os.fstat(fd).st_size
-            try:
-                view = memoryview(data)
-                while view:
-                    written = os.write(fd, view)
-                    view = view[written:]
-                os.fsync(fd)
-            except BaseException:
-                try:
-                    os.ftruncate(fd, size)
-                except OSError:  # pragma: no cover - resume drops a torn last row anyway
-                    pass
-                raise
-        finally:
-            os.close(fd)
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
-
-
 class RunLock:
     """An exclusive advisory lock on ``run_dir/.lock`` (``flock``), held while a run trains.
 
@@ -325,18 +231,6 @@ def remove_stale_temp_files(directory: str | os.PathLike) -> list[Path]:
     return removed
 
 
-def write_status(run_dir: str | os.PathLike, **fields: Any) -> None:
-    """Write ``run_dir/status.json`` atomically (``status``: running/complete/failed/interrupted).
-
-    The host, pid and time of the update are added, so that a collector can tell a run that
-    is still going from one whose process was killed.
-    """
-    fields.setdefault("host", socket.gethostname())
-    fields.setdefault("pid", os.getpid())
-    fields["updated_at"] = time.time()
-    atomic_write_text(Path(run_dir) / "status.json", json.dumps(fields, indent=2, sort_keys=True) + "\n")
-
-
 def run_metadata(seeds: list[int]) -> dict[str, Any]:
     """Provenance of a run: git commit of the code, package versions, seeds, host, command.
 
@@ -388,12 +282,3 @@ def _ray_node() -> dict[str, Any]:
         return {"ray_node_id": ray.get_runtime_context().get_node_id()}
     except Exception:  # pragma: no cover - provenance is best effort
         return {}
-
-
-def read_status(run_dir: str | os.PathLike) -> dict[str, Any] | None:
-    """The run's ``status.json`` as a dict; ``None`` if it is missing or not valid JSON."""
-    path = Path(run_dir) / "status.json"
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (FileNotFoundError, json.JSONDecodeError):
-        return None

@@ -46,6 +46,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 from collections.abc import Sequence
 from contextlib import ExitStack
 from pathlib import Path
@@ -55,8 +56,8 @@ import torch
 
 from pimbot_rl.config.schema import RUN_ONLY_FIELDS, ConfigError, TrainConfig, config_differences
 from pimbot_rl.trainers import checkpoint as checkpoint_api
+from pimbot_rl.trainers import faults, nonfinite
 from pimbot_rl.trainers import io as rio
-from pimbot_rl.trainers import nonfinite
 from pimbot_rl.trainers.build import (
     ROW_ALGORITHM_FIELDS,
     build_callbacks,
@@ -64,8 +65,8 @@ from pimbot_rl.trainers.build import (
     build_run_transforms,
 )
 from pimbot_rl.trainers.callbacks import Callback
-from pimbot_rl.trainers.errors import NonFiniteError
-from pimbot_rl.trainers.run_dir import locked, open_run
+from pimbot_rl.trainers.errors import NonFiniteError, RunDirExistsError
+from pimbot_rl.trainers.run_dir import PENDING_CHECKPOINT, locked, open_run, settle_pending_checkpoints
 from pimbot_rl.trainers.trainer import EVAL_SALT, Trainer
 from pimbot_rl.transforms.groups import RowGroup
 
@@ -203,11 +204,29 @@ class PackedJob:
 
 
 class PackedJobsFailed(RuntimeError):
-    """Some jobs of a pack failed (``failed``: their run dirs); ``others`` can resume without them."""
+    """Some jobs of a pack failed (``failed``: their run dirs); ``others`` can resume without them.
 
-    def __init__(self, message: str, failed: list[Path], others: list[Path]) -> None:
+    ``reasons`` maps a failed job's run dir (a string) to its own one-line reason, where it has one.
+    """
+
+    def __init__(
+        self, message: str, failed: list[Path], others: list[Path], reasons: dict[str, str] | None = None
+    ) -> None:
         super().__init__(message)
         self.failed, self.others = failed, others
+        self.reasons = dict(reasons or {})
+
+
+class PackedJobsApart(ValueError):
+    """The jobs of a pack would resume from different episodes (``episodes``: run dir -> episode).
+
+    Two-phase pack checkpoints never leave jobs so; jobs resumed apart by hand, or packed anew,
+    can. :func:`train_packed` then trains the jobs of each episode as a pack of their own.
+    """
+
+    def __init__(self, message: str, episodes: dict[str, int]) -> None:
+        super().__init__(message)
+        self.episodes = dict(episodes)
 
 
 class PackedTrainer(Trainer):
@@ -300,6 +319,7 @@ class PackedTrainer(Trainer):
             "generator": job.generator.get_state(),
             "transforms": [t.state_dict() for t in job.transforms],
             "last_eval": dict(job.last_eval),
+            "eval_csv": None if job.csv is None else job.csv.record.to_dict(),
         }
 
     def _restore_jobs(self) -> None:
@@ -311,10 +331,10 @@ class PackedTrainer(Trainer):
             str(j.run_dir): None if s is None else int(s["episode"]) for j, s in zip(self.jobs, states)
         }
         if len(set(episodes.values())) != 1:
-            raise ValueError(
+            raise PackedJobsApart(
                 "the jobs of a pack must resume from one episode, got "
-                + ", ".join(f"{d}: {'fresh' if e is None else e}" for d, e in episodes.items())
-                + " (the packing launcher packs jobs by their checkpoint's episode)"
+                + ", ".join(f"{d}: {'fresh' if e is None else e}" for d, e in episodes.items()),
+                {d: (e or 0) for d, e in episodes.items()},
             )
         states = self._with_cost_states(states)
         merged = {k: _concat_rows([s[k] for s in states]) for k in _ROW_ENTRIES}
@@ -364,12 +384,30 @@ class PackedTrainer(Trainer):
         ]
 
     def save_checkpoint(self) -> Path:
-        """Write every job's ``checkpoint.pt`` (its rows); a non-finite state is never written."""
+        """Write every job's ``checkpoint.pt`` (its rows) as one unit; a non-finite state is never written.
+
+        Two phases: every job's :data:`~pimbot_rl.trainers.run_dir.PENDING_CHECKPOINT` (each
+        written atomically), then each renamed over the job's ``checkpoint.pt``. A kill in the
+        middle leaves files from which the next start
+        (:func:`~pimbot_rl.trainers.run_dir.settle_pending_checkpoints`) brings every job to one
+        episode, never jobs at two episodes that could not share a pack again.
+        """
         nonfinite.check_state(self, then="not saving it: ")
+        states = [self.job_state(job) for job in self.jobs]
+        if len(self.jobs) == 1:
+            rio.save_checkpoint(self.jobs[0].run_dir / "checkpoint.pt", states[0])
+        else:
+            for job, state in zip(self.jobs, states):
+                rio.save_checkpoint(job.run_dir / PENDING_CHECKPOINT, state)
+                faults.point("pack_staged")
+            for job in self.jobs:
+                os.replace(job.run_dir / PENDING_CHECKPOINT, job.run_dir / "checkpoint.pt")
+                rio.fsync_dir(job.run_dir)
+                faults.point("pack_committed")
         for job in self.jobs:
-            rio.save_checkpoint(job.run_dir / "checkpoint.pt", self.job_state(job))
             job.last_checkpoint_episode = self.episode
         self.last_checkpoint_episode = self.episode
+        faults.point("checkpoint_saved")
         return self.jobs[0].run_dir / "checkpoint.pt"
 
     # ---------------------------------------------------------------- loop
@@ -420,6 +458,10 @@ class PackedTrainer(Trainer):
         return bad
 
     def _open(self) -> None:
+        settled = settle_pending_checkpoints([job.run_dir for job in self.jobs])
+        if settled:
+            log.info("%s: %s", ", ".join(str(j.run_dir) for j in self.jobs), settled)
+        refused: dict[str, str] = {}
         for job in self.jobs:
 
             def stash(state: dict[str, Any], source: str, job: PackedJob = job) -> int:
@@ -432,7 +474,20 @@ class PackedTrainer(Trainer):
                 job.resume_state = state
                 return int(state["episode"])
 
-            job.csv = open_run(job.run_dir, job.cfg, self.columns, stash)
+            try:
+                job.csv = open_run(job.run_dir, job.cfg, self.columns, stash)
+            except (rio.RunFileError, RunDirExistsError) as err:
+                if len(self.jobs) == 1:
+                    raise
+                refused[str(job.run_dir)] = str(err)  # this job fails alone (its directory is untouched)
+        if refused:
+            failed = [j.run_dir for j in self.jobs if str(j.run_dir) in refused]
+            raise PackedJobsFailed(
+                "; ".join(refused.values()),
+                failed,
+                [j.run_dir for j in self.jobs if str(j.run_dir) not in refused],
+                refused,
+            )
         self._restore_jobs()
 
     def _fire(self, hook: str, *args: Any) -> None:
@@ -445,6 +500,7 @@ class PackedTrainer(Trainer):
 
     def _write_status(self, status: str, **fields: Any) -> None:
         fields.pop("last_checkpoint_episode", None)
+        fields.pop("eval_csv", None)
         rate = fields.pop("seed_episodes_per_s", None)
         for job in self.jobs:
             extra: dict[str, Any] = {}
@@ -455,6 +511,8 @@ class PackedTrainer(Trainer):
                     "pack_rows": self.n_seeds,
                     "pack_jobs": len(self.jobs),
                 }
+            if job.csv is not None:
+                extra["eval_csv"] = job.csv.record.to_dict()
             rio.write_status(
                 job.run_dir,
                 status=status,
@@ -474,6 +532,7 @@ class PackedTrainer(Trainer):
             mine = {k: v[job.rows] for k, v in metrics.items()}
             job_rows = rows[job.start : job.stop]
             job.csv.append(job_rows)
+            faults.point("eval_appended")
             job.final_metrics = {k: v.tolist() for k, v in mine.items()}
             job.last_eval = {k: float(v.float().mean()) for k, v in mine.items()}
         self._write_status("running")
@@ -522,9 +581,11 @@ def train_packed(
 ) -> dict[str, dict[str, Any]]:
     """Train ``cfgs`` in as few processes' worth of packs as they allow, here, one pack after another.
 
-    Returns ``{run_dir: summary or {"status": "failed", "error": message}}``. A job whose rows
-    went non-finite is recorded as failed (``status.json``) and the rest of its pack resumes
-    from their last checkpoints without it.
+    Returns ``{run_dir: summary or {"status": "failed", "error": message}}``. A job that cannot
+    be built, whose run directory refuses it (a damaged ``eval.csv``, another configuration's
+    checkpoint) or whose rows went non-finite is recorded as failed and the rest of its pack
+    trains (or resumes from their last checkpoints) without it. Jobs that would resume from
+    different episodes (resumed apart by hand) train as one pack per episode.
     """
     results: dict[str, dict[str, Any]] = {}
     usable = []
@@ -534,24 +595,35 @@ def train_packed(
         except ConfigError as err:
             results[str(c.run_dir)] = {"status": "failed", "error": str(err)}
             Path(c.run_dir).mkdir(parents=True, exist_ok=True)
-            rio.write_status(c.run_dir, status="failed", reason=str(err))
+            if not any((Path(c.run_dir) / f).exists() for f in ("status.json", "eval.csv", "checkpoint.pt")):
+                rio.write_status(c.run_dir, status="failed", reason=str(err))
             continue
         usable.append(c)
     cfgs = usable
-    for pack in group_jobs(cfgs):
-        todo = [cfgs[i] for i in pack]
-        while todo:
-            try:
-                for summary in PackedTrainer(todo, callbacks).train():
-                    results[summary["run_dir"]] = {"status": "complete", **summary}
-                todo = []
-            except PackedJobsFailed as err:
-                failed = {str(p) for p in err.failed}
-                for c in todo:
-                    if str(Path(c.run_dir)) in failed:
-                        results[str(c.run_dir)] = {"status": "failed", "error": str(err)}
-                log.warning("packed jobs failed and leave their pack: %s", err)
-                todo = [
-                    dataclasses.replace(c, resume=True) for c in todo if str(Path(c.run_dir)) not in failed
-                ]
+    queue = [[cfgs[i] for i in pack] for pack in group_jobs(cfgs)]
+    while queue:
+        todo = queue.pop(0)
+        try:
+            for summary in PackedTrainer(todo, callbacks).train():
+                results[summary["run_dir"]] = {"status": "complete", **summary}
+        except PackedJobsFailed as err:
+            failed = {str(p) for p in err.failed}
+            for c in todo:
+                if str(Path(c.run_dir)) in failed:
+                    reason = err.reasons.get(str(Path(c.run_dir)), str(err))
+                    results[str(c.run_dir)] = {"status": "failed", "error": reason}
+            log.warning("packed jobs failed and leave their pack: %s", err)
+            rest = [dataclasses.replace(c, resume=True) for c in todo if str(Path(c.run_dir)) not in failed]
+            if rest:
+                queue.insert(0, rest)
+        except PackedJobsApart as err:
+            by_episode: dict[int, list[TrainConfig]] = {}
+            for c in todo:
+                by_episode.setdefault(err.episodes[str(Path(c.run_dir))], []).append(c)
+            log.warning(
+                "%s: training the jobs of each episode as a pack of their own (%s)",
+                err,
+                ", ".join(f"episode {e}: {len(cs)} job(s)" for e, cs in sorted(by_episode.items())),
+            )
+            queue[:0] = list(by_episode.values())
     return results

@@ -32,8 +32,8 @@ from tensordict import TensorDict
 from pimbot_rl.config.schema import AlgorithmConfig, TrainConfig
 from pimbot_rl.modules import rows as R
 from pimbot_rl.trainers import checkpoint as checkpoint_api
+from pimbot_rl.trainers import faults, nonfinite
 from pimbot_rl.trainers import io as rio
-from pimbot_rl.trainers import nonfinite
 from pimbot_rl.trainers.build import build_callbacks, build_learner, row_hyperparameters
 from pimbot_rl.trainers.callbacks import Callback
 
@@ -42,7 +42,7 @@ from pimbot_rl.trainers.errors import NonFiniteError, RunDirExistsError, Trainin
 from pimbot_rl.trainers.metrics import episode_metrics, metric_columns, reported_extras
 from pimbot_rl.trainers.rng import SeedStreams
 from pimbot_rl.trainers.rollout import rollout
-from pimbot_rl.trainers.run_dir import locked, open_run
+from pimbot_rl.trainers.run_dir import locked, open_run, settle_pending_checkpoints
 from pimbot_rl.trainers.signals import StopSignals
 
 __all__ = [
@@ -135,6 +135,8 @@ class Trainer:
         self.last_eval: dict[str, float] = {}
         self.run_dir = Path(cfg.run_dir)
         self.last_checkpoint_episode: int | None = None
+        #: the run's eval.csv, once the run directory is open (its record goes into checkpoints)
+        self.eval_csv: rio.EvalCSV | None = None
         #: the last training rollout, kept for the diagnosis of a non-finite loss
         self.last_rollout: TensorDict | None = None
         #: False from the start of an iteration until its evaluation row is written: a state
@@ -199,6 +201,7 @@ class Trainer:
         path = self.run_dir / "checkpoint.pt"
         rio.save_checkpoint(path, self.state_dict())
         self.last_checkpoint_episode = self.episode
+        faults.point("checkpoint_saved")
         return path
 
     # ---------------------------------------------------------- iterations
@@ -301,6 +304,10 @@ class Trainer:
                 method(self, *args)
 
     def _write_status(self, status: str, **fields: Any) -> None:
+        """``status.json``: the status, the episode, the last checkpoint and the record of ``eval.csv``."""
+        fields.setdefault("last_checkpoint_episode", self.last_checkpoint_episode)
+        if self.eval_csv is not None:
+            fields.setdefault("eval_csv", self.eval_csv.record.to_dict())
         rio.write_status(
             self.run_dir,
             status=status,
@@ -312,7 +319,10 @@ class Trainer:
 
     def _open(self) -> None:
         """Make the run directory ready (new, resumed or replaced) and open its ``eval.csv``."""
-        self._csv = open_run(self.run_dir, self.cfg, self.columns, self._resume_from)
+        settled = settle_pending_checkpoints([self.run_dir])  # a pack's checkpoint, interrupted
+        if settled:
+            log.info("%s: %s", self.run_dir, settled)
+        self.eval_csv = open_run(self.run_dir, self.cfg, self.columns, self._resume_from)
 
     def _train_locked(self) -> dict[str, Any]:
         cfg, stop = self.cfg, self._stop
@@ -343,7 +353,7 @@ class Trainer:
                 )
         except Exception as err:
             reason = str(err) if isinstance(err, NonFiniteError) else f"{type(err).__name__}: {err}"
-            self._write_status("failed", reason=reason, last_checkpoint_episode=self.last_checkpoint_episode)
+            self._write_status("failed", reason=reason)
             self._fire("on_close")
             raise
         finally:
@@ -356,7 +366,6 @@ class Trainer:
             status,
             wall_time_s=round(elapsed, 3),
             seed_episodes_per_s=round((self.episode - ep0) * self.n_seeds / max(elapsed, 1e-9), 1),
-            last_checkpoint_episode=self.last_checkpoint_episode,
             **({"signal": signal.Signals(stop.signum).name} if status == "interrupted" else {}),
         )
         if status == "interrupted":
@@ -392,6 +401,7 @@ class Trainer:
             self._consistent = True
             if self.episode // cfg.checkpoint_every > before // cfg.checkpoint_every:
                 self.save_checkpoint()
+                self._write_status("running")  # its last_checkpoint_episode, for the launchers
             if self._stop.signum is not None:
                 break
 
@@ -400,7 +410,8 @@ class Trainer:
         nonfinite.check_state(self, then="training stopped, ")
         metrics = self.evaluate()
         rows = self._rows(metrics)
-        self._csv.append(rows)
+        self.eval_csv.append(rows)
+        faults.point("eval_appended")
         self._write_status("running")
         self._final_metrics = {k: v.tolist() for k, v in metrics.items()}
         self.last_eval = {k: float(v.float().mean()) for k, v in metrics.items()}

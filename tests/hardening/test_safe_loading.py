@@ -206,7 +206,7 @@ def test_yaml_config_with_python_tags_is_rejected(tmp_path, make_cfg):
     d = tmp_path / "run"
     marker = tmp_path / "PWNED"
     d.mkdir()  # a run killed before its first checkpoint, with a tampered config.yaml
-    (d / "eval.csv").write_text("episode,seed\n")
+    (d / "eval.csv").write_text("episode,seed\n10,0\n")  # rows that must not be lost
     (d / "config.yaml").write_text(f"seed: !!python/object/apply:pathlib.Path.touch [{str(marker)!r}]\n")
     from pimbot_rl.trainers.trainer import RunDirExistsError
 

@@ -84,7 +84,7 @@ def test_eval_csv_holds_the_received_by_action_columns(train_run):
 
 def test_resuming_a_run_written_with_fewer_columns_keeps_its_header(tmp_path):
     """A run started before new eval.csv columns existed still resumes (and keeps its header)."""
-    from pimbot_rl.trainers.io import CheckpointError, EvalCSV
+    from pimbot_rl.trainers.io import EvalCSV, EvalFileError
 
     path = tmp_path / "eval.csv"
     old = EvalCSV(path, ["episode", "seed", "collective_return"])
@@ -98,5 +98,5 @@ def test_resuming_a_run_written_with_fewer_columns_keeps_its_header(tmp_path):
     assert new.columns == ["episode", "seed", "collective_return"]
     new.append([{"episode": 20, "seed": 0, "collective_return": 3.0, "received_0_lever": 0.5}])
     assert path.read_text().splitlines() == ["episode,seed,collective_return", "10,0,1.0", "20,0,3.0"]
-    with pytest.raises(CheckpointError, match="different configuration"):
+    with pytest.raises(EvalFileError, match="different configuration"):
         EvalCSV(path, ["episode", "seed", "success_rate"], resume_episode=10)

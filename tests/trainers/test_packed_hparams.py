@@ -93,8 +93,10 @@ def _same_layout(packed: dict, alone: dict) -> None:
     elif isinstance(packed, dict):
         assert list(packed) == list(alone)
         for k in packed:
-            if k not in ("state", "config", "last_eval", "generator"):
+            if k not in ("state", "config", "last_eval", "generator", "eval_csv"):
                 _same_layout(packed[k], alone[k])
+        if "eval_csv" in packed:  # the files' records: as many rows (their bytes follow the floats)
+            assert packed["eval_csv"]["rows"] == alone["eval_csv"]["rows"]
         if "state" in packed:  # an optimiser's: per parameter, the same entries and shapes
             assert list(packed["state"]) == list(alone["state"])
             for i in packed["state"]:
