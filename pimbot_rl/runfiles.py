@@ -68,11 +68,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(err, OSError) and err.filename is None:  # name the file (a full disk, ...)
+            raise OSError(err.errno, err.strerror, str(path)) from None
         raise
     fsync_dir(path.parent)
 
@@ -156,8 +158,8 @@ def verified_prefix(path: Path, data: bytes | None, record: EvalRecord, what: st
         raise EvalFileError(f"{path} is missing, but {what} recorded {record.rows} rows in it")
     if len(data) < record.bytes:
         raise EvalFileError(
-            f"{path} holds {_count_rows(data)} complete rows where {what} recorded {record.rows} "
-            f"({len(data)} of {record.bytes} bytes): rows were lost"
+            f"{path} is shorter than {what} recorded ({len(data)} of {record.bytes} bytes, "
+            f"{record.rows} rows recorded): rows were lost or changed"
         )
     head = data[: record.bytes]
     if hashlib.sha256(head).hexdigest() != record.sha256:
@@ -170,10 +172,14 @@ def verified_prefix(path: Path, data: bytes | None, record: EvalRecord, what: st
 def check_eval_lines(
     path: Path, lines: Sequence[str], columns: Sequence[str], seeds: Sequence[int] | None = None
 ) -> None:
-    """Check rows of an ``eval.csv`` without a record: whole, numeric, seed blocks, episodes increasing.
+    """Check rows of an ``eval.csv`` without a record: whole, numeric, one row per seed and evaluation.
+
+    Every line has the header's number of fields, every field is a number, episode and seed are
+    integers, and every evaluated episode has exactly one row for each of ``seeds`` (without
+    them: for the seeds of the first evaluation), in any order.
 
     Raises:
-        EvalFileError: naming the first bad line.
+        EvalFileError: naming the first bad line or evaluation.
     """
     n = len(columns)
     try:
@@ -182,16 +188,7 @@ def check_eval_lines(
         raise EvalFileError(
             f"{path}: its header {','.join(columns)!r} has no episode and seed columns"
         ) from None
-    last_ep: float | None = None
-    block: list[int] = []
-
-    def close_block(lineno: int) -> None:
-        if seeds is not None and block and block != list(seeds):
-            raise EvalFileError(
-                f"{path}: the evaluation at episode {last_ep:g} (before line {lineno}) has rows for "
-                f"seeds {block}, not {list(seeds)}: rows are missing or repeated"
-            )
-
+    by_episode: dict[int, list[int]] = {}
     for lineno, line in enumerate(lines, start=2):
         fields = line.split(",")
         if len(fields) != n:
@@ -207,13 +204,16 @@ def check_eval_lines(
         ep, seed = values[ep_i], values[seed_i]
         if not (math.isfinite(ep) and ep == int(ep) and math.isfinite(seed) and seed == int(seed)):
             raise EvalFileError(f"{path}: line {lineno} has a non-integer episode or seed (a damaged row)")
-        if last_ep is None or ep != last_ep:
-            if last_ep is not None and ep < last_ep:
-                raise EvalFileError(f"{path}: line {lineno} goes back from episode {last_ep:g} to {ep:g}")
-            close_block(lineno)
-            last_ep, block = ep, []
-        block.append(int(seed))
-    close_block(len(lines) + 2)
+        by_episode.setdefault(int(ep), []).append(int(seed))
+    expected = sorted(seeds) if seeds is not None else None
+    for ep, got in by_episode.items():
+        if expected is None:
+            expected = sorted(got)
+        if sorted(got) != expected:
+            raise EvalFileError(
+                f"{path}: the evaluation at episode {ep} has rows for seeds {sorted(got)}, not "
+                f"{expected}: rows are missing or repeated"
+            )
 
 
 class EvalCSV:
@@ -342,7 +342,7 @@ class EvalCSV:
             except ValueError:
                 row_episode = None
             if row_episode is not None and row_episode > episode:
-                break  # past the checkpoint: recomputed
+                continue  # past the checkpoint: recomputed
             kept.append(line)
         try:
             check_eval_lines(self.path, kept, self.columns, seeds)
@@ -378,11 +378,13 @@ class EvalCSV:
                     written = os.write(fd, view)
                     view = view[written:]
                 os.fsync(fd)
-            except BaseException:
+            except BaseException as err:
                 try:
                     os.ftruncate(fd, size)
                 except OSError:  # pragma: no cover - resume cuts the file back to its record anyway
                     pass
+                if isinstance(err, OSError) and err.filename is None:
+                    raise OSError(err.errno, err.strerror, str(self.path)) from None
                 raise
         finally:
             os.close(fd)
@@ -403,6 +405,7 @@ def read_eval_text(
     *,
     complete: bool,
     seeds: Sequence[int] | None = None,
+    last_episode: int | None = None,
 ) -> str:
     """The verified text of a run's ``eval.csv`` (header and rows).
 
@@ -410,11 +413,34 @@ def read_eval_text(
     was recorded; of an unfinished run, the rows up to the last recorded write (rows appended
     after it, by a process killed before it could record them, are left out). Without one
     (a run of an older version): :func:`check_eval_lines`, a torn last line of an unfinished
-    run left out.
+    run left out. With ``last_episode`` (a complete run's last episode), the last evaluation
+    must be at that episode.
 
     Raises:
         EvalFileError: naming the file and what is wrong with it.
     """
+    text = _read_eval_text(path, record, complete, seeds)
+    if last_episode is not None:
+        lines = text.rstrip("\n").split("\n")
+        header = lines[0].split(",")
+        last = None
+        if len(lines) > 1 and "episode" in header:
+            try:
+                last = float(lines[-1].split(",")[header.index("episode")])
+            except (ValueError, IndexError):
+                last = None
+        if last != last_episode:
+            shown = "none" if last is None else f"{last:g}"
+            raise EvalFileError(
+                f"{path}: the complete run's last evaluation is at episode {shown}, not at its last "
+                f"episode {last_episode}: rows are missing"
+            )
+    return text
+
+
+def _read_eval_text(
+    path: str | os.PathLike, record: EvalRecord | None, complete: bool, seeds: Sequence[int] | None
+) -> str:
     path = Path(path)
     try:
         data: bytes | None = path.read_bytes()
@@ -482,6 +508,27 @@ def read_status_file(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     if not isinstance(status, dict):
         raise RunFileError(f"{path} is damaged (it holds a {type(status).__name__}, not a mapping)")
     return status
+
+
+def verify_complete_run(run_dir: str | os.PathLike, status: dict[str, Any]) -> None:
+    """Check that a run whose ``status`` says complete has the whole ``eval.csv`` it recorded.
+
+    Raises:
+        RunFileError: naming the file (``eval.csv`` or a damaged record in ``status.json``).
+    """
+    run_dir = Path(run_dir)
+    record = EvalRecord.from_dict(status.get("eval_csv"), str(run_dir / "status.json"))
+    seeds = status.get("seeds")
+    if not (isinstance(seeds, list) and all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)):
+        seeds = None
+    episode = status.get("episode")
+    read_eval_text(
+        run_dir / "eval.csv",
+        record,
+        complete=True,
+        seeds=seeds,
+        last_episode=episode if isinstance(episode, int) and not isinstance(episode, bool) else None,
+    )
 
 
 def read_status(run_dir: str | os.PathLike) -> dict[str, Any] | None:

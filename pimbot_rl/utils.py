@@ -83,6 +83,16 @@ def fail(message: object, code: int = 2) -> NoReturn:
     raise SystemExit(code)
 
 
+def one_line_errors(parser: Any, command: str) -> Any:
+    """Make an ``argparse`` parser report a bad argument as :func:`fail` does (one line, exit 2).
+
+    argparse's own report is its usage (several lines) then the error; the command's ``--help``
+    still shows the usage.
+    """
+    parser.error = lambda message: fail(f"{command}: {message} (see pimbot-rl {command} --help)")
+    return parser
+
+
 _NOISE_PREFIXES = (
     "object_type=",
     "See https://hydra.cc",

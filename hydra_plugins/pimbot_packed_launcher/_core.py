@@ -87,6 +87,13 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
     config, context = launcher.config, launcher.hydra_context
     assert config is not None and context is not None
     params = OmegaConf.to_container(OmegaConf.create(launcher.params), resolve=True)
+    for name, value in (("n_workers", params.get("n_workers")), ("max_rows", params.get("max_rows"))):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(
+                f"hydra.launcher.{name}: expected a positive integer"
+                + (" or null (one per core)" if name == "n_workers" else "")
+                + f", got {value!r}"
+            )
     setup_globals()
     configure_log(config.hydra.hydra_logging, config.hydra.verbose)
     sweep_dir = Path(str(config.hydra.sweep.dir)).absolute()

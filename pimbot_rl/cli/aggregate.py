@@ -12,6 +12,15 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+from pimbot_rl.utils import fail, one_line_errors
+
+
+def _cannot_write(err: OSError, what: str, option: str) -> None:
+    where = f" {err.filename}" if err.filename else ""
+    fail(
+        f"aggregate: cannot write {what}{where} ({err.strerror or err}); pass {option} to put it elsewhere", 1
+    )
+
 
 def cmd_aggregate(argv: Sequence[str]) -> None:
     """``pimbot-rl aggregate SWEEP_DIR``: the table of its runs, the report, the failed or unfinished runs."""
@@ -25,6 +34,7 @@ def cmd_aggregate(argv: Sequence[str]) -> None:
             "every config field), write the report, and list failed or unfinished runs."
         ),
     )
+    one_line_errors(p, "aggregate")
     p.add_argument("sweep_dir")
     p.add_argument(
         "--out", default=None, help="table path (.parquet or .csv; default SWEEP_DIR/aggregate.csv)"
@@ -43,7 +53,10 @@ def cmd_aggregate(argv: Sequence[str]) -> None:
     if not root.is_dir():
         p.error(f"{root} is not a directory")
     table, runs = collect(root, include_incomplete=args.include_incomplete)
-    out = write_table(table, args.out or root / "aggregate.csv")
+    try:
+        out = write_table(table, args.out or root / "aggregate.csv")
+    except OSError as err:
+        _cannot_write(err, "the table", "--out")
     print(
         f"{len(runs)} runs found, {sum(r.status == 'complete' for r in runs)} complete; table: {out} "
         f"({len(table)} rows)"
@@ -66,12 +79,15 @@ def cmd_aggregate(argv: Sequence[str]) -> None:
     preamble = []
     if summary:
         preamble = [f"## Sweep summary by {', '.join(f'`{g}`' for g in group_by)}", "", *summary, ""]
-    path, _, _ = build_report(
-        root,
-        args.report_dir or root / "report",
-        title=f"pimbot_rl runs under `{root.resolve().name}`",
-        preamble=preamble,
-    )
+    try:
+        path, _, _ = build_report(
+            root,
+            args.report_dir or root / "report",
+            title=f"pimbot_rl runs under `{root.resolve().name}`",
+            preamble=preamble,
+        )
+    except OSError as err:
+        _cannot_write(err, "the report", "--report-dir")
     print(f"report: {path}")
     if any(r.status in ("failed", "killed", "stale", "unreadable") for r in runs):
         raise SystemExit(1)

@@ -15,6 +15,22 @@ from pimbot_rl.experiments.reproduce import (
     reproduce,
     seed_counts,
 )
+from pimbot_rl.utils import one_line_errors
+
+
+def _bounded(low: int, high: int, what: str):
+    """An argparse type: an int in [low, high], else an error that says why."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be in [{low}, {high}] ({what}), got {value}")
+        return value
+
+    return parse
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,6 +43,7 @@ def _parser() -> argparse.ArgumentParser:
             "REPORT.md and figures. Complete runs are reused; interrupted ones resume."
         ),
     )
+    one_line_errors(p, "reproduce")
     p.add_argument(
         "--quick",
         action="store_true",
@@ -45,7 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--report-dir", default="report", help="where REPORT.md and figures/ go (default: report)")
     p.add_argument(
         "--workers",
-        type=int,
+        type=_bounded(1, 1024, "processes at once"),
         default=None,
         help="parallel processes (default: one per core; packed, local, joblib and submitit_local)",
     )
@@ -83,12 +100,12 @@ def _parser() -> argparse.ArgumentParser:
         help=f"the rooms (default {' '.join(ROOMS)}; with --quick {' '.join(QUICK['rooms'])})",
     )
     p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
-    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--episodes", type=_bounded(1, 2**32, "training episodes per seed"), default=None)
     p.add_argument(
         "--seeds",
         "--n-seeds",
         dest="seeds",
-        type=int,
+        type=_bounded(1, 10**6, "seeds per job"),
         default=None,
         help=f"seeds per job (default {DEFAULT_SEEDS}), e.g. --seeds 30",
     )

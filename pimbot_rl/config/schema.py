@@ -21,6 +21,21 @@ ALGORITHMS = ("lio", "pg")
 LOOKAHEAD_MODES = ("first_order", "create_graph", "auto")
 LOGGERS = ("csv", "wandb")
 
+#: seeds lie in [SEED_MIN, SEED_MAX]: the random streams hash a seed's 64 bits (pimbot_rl.rng) and
+#: the initial weights draw from a generator seeded with its low 63, so in this range no two seeds
+#: share a stream or initial weights (2**64 was seed 0 again)
+SEED_MIN, SEED_MAX = -(2**62), 2**62 - 1
+#: more torch threads than this only thrash (and torch crashes at some tens of thousands); this
+#: library's networks gain nothing past a few
+MAX_THREADS = 256
+#: a network layer wider than this is a typo (2^16 units; a hidden layer of the paper has 64)
+MAX_HIDDEN = 2**16
+#: the per-seed streams repeat after 2^32 draws, and a run draws several per episode: no run can
+#: have more episodes (the trainer checks the exact budget after its first iteration)
+MAX_EPISODES = 2**32
+#: more rows (seeds) than this in one process is a typo; memory is checked by the trainer
+MAX_SEEDS = 10**6
+
 #: Fields that never change what a run writes (eval.csv, checkpoints): where its files go,
 #: what happens to a directory that already holds a run, what is shown or logged on the side,
 #: and torch's intra-op threads. Two configs that differ only in them describe the same run
@@ -282,6 +297,8 @@ class TrainConfig:
             raise ConfigError(f"env.name: expected a non-empty string, got {e.name!r}")
         _choice("env.kind", e.kind, ENV_KINDS)
         _int("env.max_steps", e.max_steps, 1)
+        if e.max_steps > 10**6:
+            raise ConfigError(f"env.max_steps: at most 10**6 steps per episode, got {e.max_steps}")
         fixed = game_of(e.kind).fixed_n_agents
         if fixed is not None:
             if e.n_agents != fixed:
@@ -290,6 +307,8 @@ class TrainConfig:
                 )
         else:
             _int("env.n_agents", e.n_agents, 2)
+            if e.n_agents > 1024:
+                raise ConfigError(f"env.n_agents: at most 1024 agents, got {e.n_agents}")
             _int("env.min_at_lever", e.min_at_lever, 1)
             if e.min_at_lever >= e.n_agents:
                 raise ConfigError(
@@ -337,6 +356,11 @@ class TrainConfig:
                 raise ConfigError(
                     f"algorithm.{name}: expected a non-empty list of positive ints, got {sizes!r}"
                 )
+            if len(sizes) > 64 or max(sizes) > MAX_HIDDEN:
+                raise ConfigError(
+                    f"algorithm.{name}: at most 64 layers of at most {MAX_HIDDEN} units, got {list(sizes)!r} "
+                    "(the paper's networks have two layers of 64 or fewer)"
+                )
         _positive("algorithm.r_max", a.r_max)
         for name in ("lr_actor", "lr_incentive", "lr_cost", "cost_coeff", "entropy_coeff"):
             _nonneg(f"algorithm.{name}", getattr(a, name))
@@ -373,15 +397,49 @@ class TrainConfig:
                 raise ConfigError(f"seeds: expected a non-empty list of ints, got {self.seeds!r}")
             if len(set(self.seeds)) != len(self.seeds):
                 raise ConfigError(f"seeds: must be distinct, got {self.seeds}")
+            bad = [s for s in self.seeds if not SEED_MIN <= s <= SEED_MAX]
+            if bad:
+                raise ConfigError(
+                    f"seeds: {bad[0]} is outside [-2**62, 2**62 - 1]; the random streams and the initial "
+                    "weights are drawn from a seed's low bits, so it would repeat another seed's run"
+                )
+            if len(self.seeds) > MAX_SEEDS:
+                raise ConfigError(f"seeds: at most {MAX_SEEDS} seeds in one run, got {len(self.seeds)}")
         else:
             _int("n_seeds", self.n_seeds, 1)
-            _int("seed", self.seed, -(2**62))
+            if self.n_seeds > MAX_SEEDS:
+                raise ConfigError(
+                    f"n_seeds: at most {MAX_SEEDS} seeds in one run, got {self.n_seeds} (split them over "
+                    "several runs: seed=..., or a multirun)"
+                )
+            _int("seed", self.seed, SEED_MIN)
+            if self.seed + self.n_seeds - 1 > SEED_MAX:
+                raise ConfigError(
+                    f"seed: the seeds {self.seed}..{self.seed + self.n_seeds - 1} go past 2**62 - 1; the "
+                    "random streams and the initial weights are drawn from a seed's low bits, so they "
+                    "would repeat other seeds' runs"
+                )
         _int("episodes", self.episodes, 1)
+        if self.episodes > MAX_EPISODES:
+            raise ConfigError(
+                f"episodes: at most 2**32, got {self.episodes}: the seeds' random streams repeat after "
+                "2**32 draws, and every episode draws at least once"
+            )
         _int("episodes_per_iter", self.episodes_per_iter, 1)
         _int("eval_every", self.eval_every, 1)
         _int("n_eval", self.n_eval, 1)
+        for name in ("episodes_per_iter", "n_eval"):
+            if getattr(self, name) > 10**6:
+                raise ConfigError(
+                    f"{name}: at most 10**6 episodes per seed in one batch, got {getattr(self, name)}"
+                )
         _int("checkpoint_every", self.checkpoint_every, 1)
         _int("threads", self.threads, 1)
+        if self.threads > MAX_THREADS:
+            raise ConfigError(
+                f"threads: at most {MAX_THREADS}, got {self.threads} (torch's intra-op threads; these "
+                "networks gain nothing past a few, and torch crashes at some tens of thousands)"
+            )
         if not isinstance(self.run_dir, str) or not self.run_dir:
             raise ConfigError(f"run_dir: expected a non-empty path, got {self.run_dir!r}")
         loggers = [self.logger] if isinstance(self.logger, str) else self.logger

@@ -52,7 +52,10 @@ def _classify(status: dict[str, Any] | None, has_eval: bool) -> tuple[str, str]:
         )
     s = status.get("status", "unknown")
     if s == "complete":
-        if status.get("episode", 0) < status.get("episodes", 0):
+        episode, episodes = status.get("episode"), status.get("episodes")
+        if not isinstance(episode, int) or not isinstance(episodes, int):
+            return "unreadable", "status.json says complete but has no episode counts (damaged)"
+        if episode < episodes:
             return "unfinished", "status complete but fewer episodes than configured"
         return "complete", ""
     if s == "running":
@@ -70,44 +73,131 @@ def _classify(status: dict[str, Any] | None, has_eval: bool) -> tuple[str, str]:
     return "unfinished", f"unknown status {s!r}"
 
 
-def read_run(path: str | Path) -> RunRecord:
-    """Read one run directory; never raises for a broken run (its status says what is wrong)."""
+def _seeds(status: dict[str, Any] | None, config: dict[str, Any]) -> list[int] | None:
+    """The run's seeds as its status (or else its config) gives them; None if neither does."""
+    seeds = (status or {}).get("seeds")
+    if (
+        isinstance(seeds, list)
+        and seeds
+        and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    ):
+        return seeds
+    seeds = config.get("seeds")
+    if (
+        isinstance(seeds, list)
+        and seeds
+        and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    ):
+        return seeds
+    seed, n = config.get("seed"), config.get("n_seeds")
+    if isinstance(seed, int) and isinstance(n, int) and 0 < n < 10**7:
+        return [seed + i for i in range(n)]
+    return None
+
+
+def read_eval(path: str | Path, status: dict[str, Any] | None = None, config: dict[str, Any] | None = None):
+    """The verified rows of a run's ``eval.csv`` as a DataFrame (:func:`pimbot_rl.runfiles.read_eval_text`).
+
+    ``status`` and ``config`` are the run's (read from ``path`` when not given). A complete
+    run's file must be exactly what its ``status.json`` recorded, and its last evaluation must
+    be at its last episode; of an unfinished run, the rows up to the last recorded write.
+
+    Raises:
+        RunFileError: naming the file and what is wrong with it.
+    """
+    import io
+
+    from pimbot_rl.runfiles import EvalRecord, read_eval_text, read_status_file
+
     path = Path(path)
-    status = None
+    if status is None:
+        status = read_status_file(path)
+    config = config or {}
+    complete = bool(status) and status.get("status") == "complete"
+    record = EvalRecord.from_dict((status or {}).get("eval_csv"), str(path / "status.json"))
+    episode = (status or {}).get("episode")
+    text = read_eval_text(
+        path / "eval.csv",
+        record,
+        complete=complete,
+        seeds=_seeds(status, config),
+        last_episode=episode if complete and isinstance(episode, int) else None,
+    )
+    return pd.read_csv(io.StringIO(text))
+
+
+def _has_rows(path: Path) -> bool:
     try:
-        status = json.loads((path / "status.json").read_text())
-    except FileNotFoundError:
-        pass
-    except (json.JSONDecodeError, OSError) as err:
-        return RunRecord(path, "unreadable", detail=f"status.json: {err}")
+        return path.read_bytes().count(b"\n") > 1
+    except OSError:
+        return True
+
+
+def read_run(path: str | Path) -> RunRecord:
+    """Read one run directory; never raises for a broken run (its status says what is wrong).
+
+    Damage is never a silent result: a ``status.json`` or ``config.yaml`` that cannot be read
+    or holds no mapping, and an ``eval.csv`` that is not what the run recorded (:func:`read_eval`),
+    make the run ``unreadable``, with the file and the problem in ``detail``.
+    """
+    from pimbot_rl.runfiles import RunFileError, read_status_file
+
+    path = Path(path)
+    try:
+        status = read_status_file(path)
+    except RunFileError as err:
+        return RunRecord(path, "unreadable", detail=str(err))
     config: dict[str, Any] = {}
     try:
-        config = yaml.safe_load((path / "config.yaml").read_text()) or {}
+        loaded = yaml.safe_load((path / "config.yaml").read_text(encoding="utf-8"))
     except FileNotFoundError:
-        pass
-    except (yaml.YAMLError, OSError) as err:
-        return RunRecord(path, "unreadable", detail=f"config.yaml: {err}")
+        loaded = {}
+    except (yaml.YAMLError, OSError, UnicodeDecodeError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        return RunRecord(path, "unreadable", detail=f"{path / 'config.yaml'} is damaged ({reason})")
+    if loaded is not None and not isinstance(loaded, dict):
+        return RunRecord(
+            path,
+            "unreadable",
+            detail=f"{path / 'config.yaml'} is damaged (it holds a {type(loaded).__name__})",
+        )
+    config = loaded or {}
     df = None
-    eval_path = path / "eval.csv"
-    if eval_path.exists():
+    has_file = (path / "eval.csv").exists()
+    if not config and (status is not None or (has_file and _has_rows(path / "eval.csv"))):
+        what = (
+            "status.json and eval.csv"
+            if status is not None and has_file
+            else ("status.json" if status is not None else "eval.csv")
+        )
+        return RunRecord(
+            path,
+            "unreadable",
+            detail=f"{path / 'config.yaml'} is missing or empty: the configuration of its {what} is unknown",
+        )
+    if has_file or (status or {}).get("status") == "complete" or (status or {}).get("eval_csv"):
         try:
-            df = pd.read_csv(eval_path)
-        except (pd.errors.ParserError, pd.errors.EmptyDataError, OSError) as err:
-            return RunRecord(path, "unreadable", config=config, detail=f"eval.csv: {err}")
+            df = read_eval(path, status, config)
+        except RunFileError as err:
+            return RunRecord(path, "unreadable", config=config, detail=str(err))
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as err:
+            return RunRecord(path, "unreadable", config=config, detail=f"{path / 'eval.csv'}: {err}")
     state, detail = _classify(status, df is not None)
     if status is None and df is None and not config and (path / ".hydra").is_dir():
         detail = (
             "Hydra job without a run: it failed before training started or has not started yet "
             "(see .hydra/overrides.yaml and the job's log)"
         )
+    episode = None if status is None else status.get("episode")
+    episodes = None if status is None else status.get("episodes")
     return RunRecord(
         path,
         state,
         config,
         df,
         detail,
-        None if status is None else status.get("episode"),
-        None if status is None else status.get("episodes"),
+        episode if isinstance(episode, int) else None,
+        episodes if isinstance(episodes, int) else None,
     )
 
 

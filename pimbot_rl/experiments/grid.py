@@ -300,7 +300,15 @@ def _complete(run_dir: Path, overrides: Sequence[str]) -> bool:
     except (FileNotFoundError, yaml.YAMLError, ValueError, TypeError):
         return False
     wanted = compose_config([*overrides, f"run_dir={run_dir}"])
-    return not wanted.run_differences(saved)
+    if wanted.run_differences(saved):
+        return False
+    from pimbot_rl.runfiles import RunFileError, verify_complete_run
+
+    try:  # a complete run whose eval.csv was damaged is not reused: its resume says what is wrong
+        verify_complete_run(run_dir, status)
+    except RunFileError:
+        return False
+    return True
 
 
 def run_job(job: Job, root: Path, log_dir: Path) -> dict:
@@ -318,7 +326,9 @@ def run_job(job: Job, root: Path, log_dir: Path) -> dict:
         *job.overrides,
         f"run_dir={run_dir}",
         "threads=1",
-        "resume=true" if resume else "overwrite=true",
+        # without a checkpoint, resume starts afresh only over rows of this configuration: a
+        # directory holding another configuration's results fails the job, it is never replaced
+        "resume=true",
     ]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", WANDB_MODE="offline")
     t0 = time.perf_counter()
@@ -350,15 +360,17 @@ def run_grid_packed(jobs: Sequence[Job], root: Path, workers: int | None = None,
     root = Path(root)
     results: list[dict] = []
     todo: dict[str, tuple[Job, Any]] = {}
+    resumed: dict[str, bool] = {}
     for job in jobs:
         run_dir = job.run_dir(root)
         if _complete(run_dir, job.overrides):
             results.append({"job": job.name, "status": "reused", "wall_s": 0.0})
             continue
         resume = (run_dir / "checkpoint.pt").exists()
-        flags = ["threads=1", "progress=false", "resume=true" if resume else "overwrite=true"]
+        flags = ["threads=1", "progress=false", "resume=true"]  # (as run_job: never over other results)
         cfg = compose_config([*job.overrides, f"run_dir={run_dir}", *flags])
         todo[str(cfg.run_dir)] = (job, cfg)
+        resumed[str(cfg.run_dir)] = resume
     if todo:
         done = run_packs([c for _, c in todo.values()], root / "logs", workers=workers, echo=echo)
         rows = {}
@@ -376,7 +388,7 @@ def run_grid_packed(jobs: Sequence[Job], root: Path, workers: int | None = None,
                     "status": "ok" if ok else f"failed ({r.get('error', 'see the pack log')})",
                     "wall_s": r["wall_s"] * len(cfg.seed_list) / max(pack_rows, 1),
                     "pack": r["pack"],
-                    "resumed": bool(cfg.resume),
+                    "resumed": resumed[run_dir],
                 }
             )
             (root / "logs").mkdir(parents=True, exist_ok=True)

@@ -64,19 +64,19 @@ def train_task(cfg) -> dict:
     the same configuration is skipped, an unfinished one resumes, and errors fail only this job
     (Hydra reports them once the other jobs have run); see the module docstring.
     """
-    from pimbot_rl.trainers import ConfigError, TrainConfig, Trainer
+    from pimbot_rl.trainers import ConfigError, TrainConfig, Trainer, limits
     from pimbot_rl.trainers.io import RunFileError
     from pimbot_rl.trainers.trainer import RunDirExistsError
 
     multirun = in_multirun()
     job_dir = output_dir()  # where a multirun job records a failure before training
 
-    def fail_job(message: str, record: bool = True) -> None:
+    def fail_job(message: str, record: bool = True, code: int = 2) -> None:
         if multirun:
             if record and job_dir is not None and not holds_run(job_dir):
                 record_hydra_files(cfg)  # a job that never trained is still listed (aggregate)
             job_failed(message, job_dir if record else None)
-        fail(message)
+        fail(message, code)
 
     try:
         container = job_container(cfg)
@@ -91,15 +91,24 @@ def train_task(cfg) -> dict:
         fail_job(str(err))
     except SweepJobError as err:  # the run directory holds another (or a live) run
         fail_job(str(err), record=False)
+    except Exception as err:
+        if not limits.is_out_of_memory(err):
+            raise
+        fail_job(limits.out_of_memory_message(err, limits.run_size(tcfg)), code=1)
     try:
         result = trainer.train()
-    except (RunDirExistsError, RunFileError) as err:
+    except (RunDirExistsError, RunFileError, ConfigError) as err:
         fail_job(str(err))
     except KeyboardInterrupt as err:
         print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
         raise SystemExit(128 + getattr(err, "signum", 2)) from None  # 130 SIGINT, 143 SIGTERM
+    except OSError as err:  # the machine, not the code: a full disk, a file too large, no permission
+        mark_failed(tcfg.run_dir, err)
+        fail_job(f"cannot write the run's files: {err}", record=False, code=1)
     except Exception as err:
         mark_failed(tcfg.run_dir, err)
+        if limits.is_out_of_memory(err):
+            fail_job(limits.out_of_memory_message(err, limits.run_size(tcfg)), record=False, code=1)
         raise
     print_summary(result, tcfg)
     return {"status": "complete", "run_dir": result["run_dir"], "wall_s": result["wall_time_s"]}
@@ -257,6 +266,18 @@ def _read_status(run_dir: Path) -> dict[str, Any] | None:
     return status if isinstance(status, dict) else None
 
 
+def _whole(run_dir: Path, status: dict[str, Any]) -> bool:
+    """Whether a complete run's ``eval.csv`` is all there (else it is resumed, which names the damage)."""
+    from pimbot_rl.runfiles import RunFileError, verify_complete_run
+
+    try:
+        verify_complete_run(run_dir, status)
+    except RunFileError as err:
+        log.warning("not skipping %s: %s", run_dir, err)
+        return False
+    return True
+
+
 def _alive_owner(status: dict[str, Any] | None) -> str | None:
     """Who is still training a run whose status says ``running`` (None if nobody)."""
     if not status or status.get("status") != "running":
@@ -308,7 +329,7 @@ def prepare_job(cfg) -> str:
     complete = (
         bool(status) and status.get("status") == "complete" and status.get("episode", 0) >= cfg.episodes
     )
-    if saved is not None and complete and same_config(saved, wanted):
+    if saved is not None and complete and same_config(saved, wanted) and _whole(run_dir, status):
         return "skip"
     if saved is not None:
         diff = _learning_differences(saved, cfg)

@@ -526,7 +526,9 @@ class PackedTrainer(Trainer):
 
     def _evaluate_and_log(self) -> None:
         nonfinite.check_state(self, then="training stopped, ")
+        drawn = self.eval_streams.counter
         metrics = self.evaluate()
+        self._check_eval_budget(drawn)
         rows = self._rows(metrics)
         for job in self.jobs:
             mine = {k: v[job.rows] for k, v in metrics.items()}

@@ -18,6 +18,7 @@ Extension points are :class:`Callback` hooks; the loop itself stays small.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import signal
@@ -32,9 +33,9 @@ from tensordict import TensorDict
 from pimbot_rl.config.schema import AlgorithmConfig, TrainConfig
 from pimbot_rl.modules import rows as R
 from pimbot_rl.trainers import checkpoint as checkpoint_api
-from pimbot_rl.trainers import faults, nonfinite
+from pimbot_rl.trainers import faults, limits, nonfinite
 from pimbot_rl.trainers import io as rio
-from pimbot_rl.trainers.build import build_callbacks, build_learner, row_hyperparameters
+from pimbot_rl.trainers.build import build_callbacks, build_core, build_learner, row_hyperparameters
 from pimbot_rl.trainers.callbacks import Callback
 
 # the errors are raised here and were defined here: this stays a place to import them from
@@ -103,6 +104,7 @@ class Trainer:
         (:data:`~pimbot_rl.trainers.build.ROW_ALGORITHM_FIELDS`; default: ``cfg.algorithm``'s).
         """
         self.cfg = cfg
+        limits.check_threads(cfg.threads)
         torch.set_num_threads(cfg.threads)
         self.device = torch.device(cfg.device)
         self.seeds = list(seeds)
@@ -115,6 +117,17 @@ class Trainer:
         self.hparams = row_hyperparameters(algorithms, self.device)
         #: every row's ε schedule (start, end, div)
         self._epsilon_schedules = [(a.epsilon_start, a.epsilon_end, a.epsilon_div) for a in algorithms]
+        core, a = build_core(cfg), cfg.algorithm  # (cheap: no network yet)
+        held = limits.learner_bytes(
+            self.n_seeds,
+            core.n_agents,
+            core.obs_dim,
+            core.n_actions,
+            a.policy_hidden,
+            a.incentive_hidden,
+            lio=a.name == "lio",
+        )
+        limits.check_memory(held, limits.run_size(dataclasses.replace(cfg, seeds=self.seeds)))
         parts = build_learner(cfg, self.device, seeds=self.seeds, transforms=transforms, hparams=self.hparams)
         self.core, self.policy, self.incentive = parts.core, parts.policy, parts.incentive
         self.act_transforms, self.learn_transforms = parts.act_transforms, parts.learn_transforms
@@ -389,9 +402,21 @@ class Trainer:
 
     def _loop(self) -> None:
         cfg = self.cfg
+        first = True
         while self.episode < cfg.episodes:
             self._consistent = False
+            drawn = self.streams.counter
             losses = self.iteration()
+            if first:  # the draws of one iteration tell whether the streams last the run
+                first = False
+                limits.check_stream_budget(
+                    self.streams.counter,
+                    self.streams.counter - drawn,
+                    limits.iterations_left(
+                        self.episode + cfg.episodes_per_iter, cfg.episodes, cfg.episodes_per_iter
+                    ),
+                    "iteration",
+                )
             before = self.episode
             self.episode += cfg.episodes_per_iter
             nonfinite.check_losses(self, losses)
@@ -405,10 +430,20 @@ class Trainer:
             if self._stop.signum is not None:
                 break
 
+    def _check_eval_budget(self, drawn: int) -> None:
+        """After an evaluation: whether the evaluation streams last the rest of the run."""
+        cfg = self.cfg
+        evals_left = (cfg.episodes - self.episode) // cfg.eval_every + 1
+        limits.check_stream_budget(
+            self.eval_streams.counter, self.eval_streams.counter - drawn, evals_left, "evaluation"
+        )
+
     def _evaluate_and_log(self) -> None:
         # NaN policies still sample (as action 0): never report such an evaluation
         nonfinite.check_state(self, then="training stopped, ")
+        drawn = self.eval_streams.counter
         metrics = self.evaluate()
+        self._check_eval_budget(drawn)
         rows = self._rows(metrics)
         self.eval_csv.append(rows)
         faults.point("eval_appended")

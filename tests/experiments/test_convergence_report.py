@@ -77,15 +77,19 @@ def test_collect_tolerates_failed_and_unfinished_runs(tmp_path):
     _fake_run(tmp_path, "a", curve=lambda s, k: 9.0)
     _fake_run(tmp_path, "b", manipulation="partial_communication", status="failed")
     (tmp_path / "c").mkdir()
-    (tmp_path / "c" / "eval.csv").write_text("episode,seed\n100,0\n")  # no status: unfinished
+    (tmp_path / "c" / "eval.csv").write_text("episode,seed\n")  # killed as it started: unfinished
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "status.json").write_text("{not json")
+    (tmp_path / "e").mkdir()  # rows without the config that wrote them: unknown, never taken as results
+    (tmp_path / "e" / "eval.csv").write_text("episode,seed\n100,0\n")
     table, runs = collect(tmp_path)
     assert set(table["run_dir"]) == {str(tmp_path / "a")}
     assert {"env.name", "manipulation.name", "algorithm.lr_actor"} <= set(table.columns)
     states = {r.path.name: r.status for r in runs}
-    assert states == {"a": "complete", "b": "failed", "c": "unfinished", "d": "unreadable"}
-    assert {r.path.name for r in problems(runs)} == {"b", "c", "d"}
+    assert states == {"a": "complete", "b": "failed", "c": "unfinished", "d": "unreadable", "e": "unreadable"}
+    assert {r.path.name for r in problems(runs)} == {"b", "c", "d", "e"}
+    details = {r.path.name: r.detail for r in runs}
+    assert "status.json is damaged" in details["d"] and "config.yaml is missing" in details["e"]
 
 
 def test_a_killed_run_is_reported_as_killed(tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from _common import small_config
@@ -103,10 +105,11 @@ def test_evaluate_refuses_the_checkpoint_of_another_run(trained, make_cfg, capsy
     assert "trained 6 episodes on er_2_1" in capsys.readouterr().out
     other = Trainer(make_cfg("other", seed=4))
     other.train()
-    with pytest.raises(
-        SystemExit, match=r"pimbot-rl: error: .*checkpoint\.pt holds the weights of another model: seeds"
-    ):
+    with pytest.raises(SystemExit) as exc:
         cmd_evaluate([str(trained.run_dir), "--checkpoint", str(other.run_dir / "checkpoint.pt")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 1 and len(err) == 1, err
+    assert re.match(r"pimbot-rl: error: .*checkpoint\.pt holds the weights of another model: seeds", err[0])
 
 
 # ------------------------------------------------------------------- init_from (fine-tuning)
