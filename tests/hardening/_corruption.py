@@ -80,8 +80,29 @@ CORRUPTIONS: dict[str, Callable[[Path], None]] = {
 OPS = ("resume", "evaluate", "aggregate")
 
 
-def cases() -> list[tuple[str, str, str, str]]:
-    """Every ``(base, file, corruption, op)`` of the matrix (meta.json, read by no command: two corruptions)."""
+#: which files each command reads (the test suite damages those; the script, every file)
+READS = {
+    "resume": ("eval.csv", "checkpoint.pt"),
+    "evaluate": ("config.yaml", "checkpoint.pt"),
+    "aggregate": ("status.json", "config.yaml", "eval.csv"),
+}
+#: ... and a few that the command does not read, but writes (it must still end exactly)
+SPOT_CHECKS = [
+    ("partial", "status.json", "delete", "resume"),
+    ("partial", "status.json", "directory", "resume"),
+    ("partial", "config.yaml", "list", "resume"),
+    ("complete", "config.yaml", "delete", "resume"),
+    ("partial", "meta.json", "garbage", "resume"),
+]
+
+
+def cases(full: bool = True) -> list[tuple[str, str, str, str]]:
+    """``(base, file, corruption, op)`` of the matrix.
+
+    ``full``: every file under every command (meta.json, read by no command, with two
+    corruptions). Otherwise the files each command reads (:data:`READS`; ``evaluate`` on the
+    complete run only) and :data:`SPOT_CHECKS`: what the test suite runs.
+    """
     out = []
     for base in BASES:
         for name in FILES:
@@ -89,8 +110,9 @@ def cases() -> list[tuple[str, str, str, str]]:
                 if name == "meta.json" and corruption not in ("delete", "garbage"):
                     continue
                 for op in OPS:
-                    out.append((base, name, corruption, op))
-    return out
+                    if full or (name in READS[op] and (op != "evaluate" or base == "complete")):
+                        out.append((base, name, corruption, op))
+    return out if full else out + SPOT_CHECKS
 
 
 # ----------------------------------------------------------------------------- the runs

@@ -46,6 +46,10 @@ OVERRIDES = [
     "resume=true",
 ]
 
+#: the chain the test suite runs: each launch killed at another point, then a kill at a seeded
+#: random moment (seconds; scaled by the reference's wall time), then to the end
+SUITE_CHAIN = ["pack_staged:4", "pack_committed:2", "eval_appended:5"]
+
 #: the deterministic chains: the fault of each launch (None: run to the end)
 FAULT_CHAINS = {
     # killed after the first job's pending checkpoint at episode 40, then after the second rename

@@ -1,10 +1,10 @@
 """Damaged run files never give a silent wrong result: the corruption matrix of ``_corruption.py``.
 
 Each of truncate / cut the tail / delete / append garbage / flip a digit / empty / a list / a
-directory, applied to each run file (``eval.csv``, ``checkpoint.pt``, ``status.json``,
-``config.yaml``, ``meta.json``) of a partial and of a complete run, then ``resume``,
-``evaluate`` and ``aggregate``: the outcome is an exact recovery or one clean line naming the
-file, after which putting the file back lets the run finish exactly (nothing lost).
+directory, applied to each run file that ``resume``, ``evaluate`` and ``aggregate`` read, of a
+partial and of a complete run, then that command: the outcome is an exact recovery or one
+clean line naming the file, after which putting the file back lets the run finish exactly
+(nothing lost). ``python _corruption.py`` runs every file under every command.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ def bases(tmp_path_factory):
     return made, cm.evaluations(made)
 
 
-@pytest.mark.parametrize("case", cm.cases(), ids=lambda c: "-".join(c))
+@pytest.mark.parametrize("case", cm.cases(full=False), ids=lambda c: "-".join(c))
 def test_a_damaged_run_file_is_recovered_exactly_or_refused_in_one_line(tmp_path, bases, case):
     made, evaluated = bases
     outcome = cm.judge(case, tmp_path, made, evaluated)

@@ -41,26 +41,19 @@ def sweep_reference(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("chain", list(pk.FAULT_CHAINS))
-def test_a_pack_killed_inside_its_file_writes_finishes_as_the_uninterrupted_sweep(
-    tmp_path, sweep_reference, chain
+def test_a_pack_killed_inside_its_file_writes_and_at_random_finishes_as_the_uninterrupted_sweep(
+    tmp_path, sweep_reference
 ):
-    ref, _ = sweep_reference
-    res = pk.run_chain(tmp_path / chain, pk.FAULT_CHAINS[chain])
-    assert res["kills"] == len(pk.FAULT_CHAINS[chain]) - 1, res  # every fault point was reached
-    assert res["complete"], res
-    assert pk.compare(ref, tmp_path / chain) == []
-    plan = read_plan(tmp_path / chain / "packs" / "plan.json")
-    assert [len(jobs) for _, jobs in plan] == [3]  # one pack, as first planned (two workers would split it)
-
-
-@pytest.mark.slow
-def test_a_pack_killed_at_random_moments_finishes_as_the_uninterrupted_sweep(tmp_path, sweep_reference):
+    """Killed between two jobs' pending checkpoints, between two renames, between two jobs'
+    evaluation rows, then at a random moment of the whole launcher (every job staged, before
+    the renames: ``test_settling_brings_every_job_of_a_pack_to_one_episode``)."""
     ref, wall = sweep_reference
-    res = pk.run_chain(tmp_path / "random", delays=pk.random_delays(7, wall))
-    assert res["kills"] >= 2, res
+    res = pk.run_chain(tmp_path / "chain", pk.SUITE_CHAIN, pk.random_delays(7, wall, kills=1))
+    assert res["kills"] >= len(pk.SUITE_CHAIN), res  # every fault point was reached
     assert res["complete"], res
-    assert pk.compare(ref, tmp_path / "random") == []
+    assert pk.compare(ref, tmp_path / "chain") == []
+    plan = read_plan(tmp_path / "chain" / "packs" / "plan.json")
+    assert [len(jobs) for _, jobs in plan] == [3]  # one pack, as first planned (two workers would split it)
 
 
 def _train_m(sweep: Path, *extra: str, fault: str | None = None) -> subprocess.CompletedProcess:
@@ -89,12 +82,13 @@ def _train_m(sweep: Path, *extra: str, fault: str | None = None) -> subprocess.C
 
 
 @pytest.mark.slow
-def test_the_issue_reproduction_a_killed_packed_multirun_is_finished_by_its_relaunch(tmp_path):
+def test_the_issue_reproduction_a_killed_packed_multirun_is_finished_by_its_relaunch(
+    tmp_path, sweep_reference
+):
     """Bug (fixed): the jobs' checkpoints were written one after another, so a SIGKILL between
     two writes left them at two episodes, and every re-launch packed them together again and
     died in ``_restore_jobs``; a re-launch with other workers also planned other packs."""
-    ref = _train_m(tmp_path / "ref", "hydra.launcher.n_workers=1")
-    assert ref.returncode == 0, ref.stderr[-3000:]
+    ref, _ = sweep_reference  # the same jobs, trained uninterrupted (run_packs, one worker)
     killed = _train_m(tmp_path / "d", "hydra.launcher.n_workers=1", fault="pack_staged:4")
     assert killed.returncode == 1, killed.stderr[-3000:]  # a failed job: exit 1, as other launchers
     err = [ln for ln in (killed.stdout + killed.stderr).splitlines() if ln.startswith("pimbot-rl: error:")]
@@ -102,14 +96,10 @@ def test_the_issue_reproduction_a_killed_packed_multirun_is_finished_by_its_rela
     again = _train_m(tmp_path / "d")  # two workers: re-planned, the pack would be split
     assert again.returncode == 0, again.stderr[-3000:]
     assert "1 pack(s) as recorded in packs/plan.json" in again.stderr + again.stdout
-    runs = sorted(p.name for p in (tmp_path / "ref").iterdir() if (p / "eval.csv").exists())
-    assert len(runs) == 3
-    for name in runs:
-        assert (tmp_path / "ref" / name / "eval.csv").read_bytes() == (
-            tmp_path / "d" / name / "eval.csv"
-        ).read_bytes()
-    # the Hydra record of every job, written once the job was accepted
-    assert all((tmp_path / "d" / name / ".hydra" / "overrides.yaml").is_file() for name in runs)
+    for m in pk.JOBS:
+        (job,) = (tmp_path / "d").glob(f"*manipulation={m},*")
+        assert (ref / m / "eval.csv").read_bytes() == (job / "eval.csv").read_bytes(), m
+        assert (job / ".hydra" / "overrides.yaml").is_file()  # written once the job was accepted
 
 
 # ------------------------------------------------------------------------------ in-process
