@@ -13,7 +13,10 @@ command               what it does
 
 Errors in the configuration (unknown keys, wrong types, out-of-range values, unknown presets,
 malformed override syntax) are reported as one line naming the field, with exit code 2, never
-a traceback. ``train`` exits 3 when training diverged (NaN/inf: ``status.json`` says
+a traceback, and so is a run directory that refuses a run (exit 2: it holds another run, a
+damaged checkpoint, an ``eval.csv`` that lost rows). ``evaluate`` and ``aggregate`` exit 1 on a
+damaged run file, every command 1 on a full disk or too little memory, a multirun 1 when a job
+failed. ``train`` exits 3 when training diverged (NaN/inf: ``status.json`` says
 ``failed``, the last good checkpoint is kept), and 130 / 143 after SIGINT / SIGTERM (a final
 checkpoint is written first; ``resume=true`` continues bit-identically).
 

@@ -20,9 +20,11 @@ multirun a job also decides what to do with its run directory:
   resumes without these checks. Single runs are unchanged: an existing run directory is a
   :class:`~pimbot_rl.trainers.trainer.RunDirExistsError` unless ``resume``/``overwrite``.
 
-Errors are one line (:func:`pimbot_rl.utils.fail`): exit 2 for a bad configuration or run
-directory, 130 / 143 after SIGINT / SIGTERM; in a multirun they fail only this job (Hydra
-reports them once the other jobs have run).
+Errors are one line (:func:`pimbot_rl.utils.fail`): exit 2 for a bad configuration or a run
+directory that refuses the run (it holds another run, a damaged or foreign checkpoint, an
+``eval.csv`` that lost rows); 1 when the machine fails the run (a full disk, too little memory);
+130 / 143 after SIGINT / SIGTERM. In a multirun they fail only this job (Hydra reports them
+once the other jobs have run, and the command exits 1).
 
 This module imports neither pandas nor torch at import time.
 """
@@ -97,7 +99,7 @@ def train_task(cfg) -> dict:
         fail_job(limits.out_of_memory_message(err, limits.run_size(tcfg)), code=1)
     try:
         result = trainer.train()
-    except (RunDirExistsError, RunFileError, ConfigError) as err:
+    except (RunDirExistsError, RunFileError, ConfigError) as err:  # the run dir refuses the run
         fail_job(str(err))
     except KeyboardInterrupt as err:
         print(f"pimbot-rl: {err or 'interrupted'}", file=sys.stderr)
