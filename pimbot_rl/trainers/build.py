@@ -13,6 +13,7 @@ run alone uses) and a per-row tensor where they differ (:mod:`pimbot_rl.modules.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -28,6 +29,7 @@ from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
 from pimbot_rl.objectives.lio import LIOLoss
 from pimbot_rl.objectives.pg import PGLoss
 from pimbot_rl.objectives.updates import IncentiveUpdater
+from pimbot_rl.trainers import limits
 from pimbot_rl.trainers.callbacks import Callback, EvalVideoCallback, LoggerCallback, ProgressBar
 from pimbot_rl.transforms import AgentTransform
 from pimbot_rl.transforms.registry import build_transforms
@@ -128,6 +130,17 @@ def build_learner(
     seeds = cfg.seed_list if seeds is None else [int(s) for s in seeds]
     h = row_hyperparameters([a], device) if hparams is None else hparams
     core = build_core(cfg)
+    # a run that cannot fit refuses before its networks allocate (and the machine swaps)
+    held = limits.learner_bytes(
+        len(seeds),
+        core.n_agents,
+        core.obs_dim,
+        core.n_actions,
+        a.policy_hidden,
+        a.incentive_hidden,
+        a.name == "lio",
+    )
+    limits.check_memory(held, limits.run_size(dataclasses.replace(cfg, seeds=seeds)))
     gens = [torch.Generator().manual_seed(int(s) & 0x7FFFFFFFFFFFFFFF) for s in seeds]
     shape = (len(seeds),)
     policy = PolicyNet(

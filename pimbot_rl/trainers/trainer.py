@@ -18,7 +18,6 @@ Extension points are :class:`Callback` hooks; the loop itself stays small.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import signal
@@ -35,7 +34,7 @@ from pimbot_rl.modules import rows as R
 from pimbot_rl.trainers import checkpoint as checkpoint_api
 from pimbot_rl.trainers import faults, limits, nonfinite
 from pimbot_rl.trainers import io as rio
-from pimbot_rl.trainers.build import build_callbacks, build_core, build_learner, row_hyperparameters
+from pimbot_rl.trainers.build import build_callbacks, build_learner, row_hyperparameters
 from pimbot_rl.trainers.callbacks import Callback
 
 # the errors are raised here and were defined here: this stays a place to import them from
@@ -117,17 +116,6 @@ class Trainer:
         self.hparams = row_hyperparameters(algorithms, self.device)
         #: every row's ε schedule (start, end, div)
         self._epsilon_schedules = [(a.epsilon_start, a.epsilon_end, a.epsilon_div) for a in algorithms]
-        core, a = build_core(cfg), cfg.algorithm  # (cheap: no network yet)
-        held = limits.learner_bytes(
-            self.n_seeds,
-            core.n_agents,
-            core.obs_dim,
-            core.n_actions,
-            a.policy_hidden,
-            a.incentive_hidden,
-            lio=a.name == "lio",
-        )
-        limits.check_memory(held, limits.run_size(dataclasses.replace(cfg, seeds=self.seeds)))
         parts = build_learner(cfg, self.device, seeds=self.seeds, transforms=transforms, hparams=self.hparams)
         self.core, self.policy, self.incentive = parts.core, parts.policy, parts.incentive
         self.act_transforms, self.learn_transforms = parts.act_transforms, parts.learn_transforms

@@ -126,6 +126,7 @@ def run_chain(root: Path, faults: list[str | None] | None = None, delays: list[f
 def compare(ref: Path, other: Path) -> list[str]:
     """What differs between two sweeps (empty: every job byte-identical)."""
     import torch
+    from _kill_harness import _same
 
     from pimbot_rl.trainers.io import load_checkpoint
 
@@ -148,18 +149,6 @@ def compare(ref: Path, other: Path) -> list[str]:
         if list((other / m).glob("checkpoint.pending.pt")) or list((other / m).glob(".*.tmp")):
             diffs.append(f"{m}: leftover files")
     return diffs
-
-
-def _same(x, y) -> bool:
-    import torch
-
-    if isinstance(x, torch.Tensor) or isinstance(y, torch.Tensor):
-        return isinstance(x, torch.Tensor) and isinstance(y, torch.Tensor) and torch.equal(x, y)
-    if isinstance(x, dict) and isinstance(y, dict):
-        return x.keys() == y.keys() and all(_same(x[k], y[k]) for k in x)
-    if isinstance(x, (list, tuple)) and isinstance(y, (list, tuple)):
-        return len(x) == len(y) and all(_same(p, q) for p, q in zip(x, y))
-    return x == y
 
 
 def reference(root: Path) -> float:

@@ -61,23 +61,10 @@ def _train_m(sweep: Path, *extra: str, fault: str | None = None) -> subprocess.C
     env.pop("PIMBOT_RL_FAULT", None)
     if fault:
         env["PIMBOT_RL_FAULT"] = fault
-    cmd = [
-        sys.executable,
-        "-m",
-        "pimbot_rl.cli",
-        "train",
-        "-m",
-        "manipulation=none,partial_communication,fake_incentive",
-        "n_seeds=2",
-        "episodes=60",
-        "eval_every=10",
-        "n_eval=2",
-        "checkpoint_every=20",
-        "progress=false",
-        "hydra/launcher=packed",
-        f"hydra.sweep.dir={sweep}",
-        *extra,
-    ]
+    # the jobs of _packed_kill.py (the multirun decides resume; the packed launcher sets threads)
+    jobs = [o for o in pk.OVERRIDES if o.split("=")[0] not in ("resume", "threads")]
+    cmd = [sys.executable, "-m", "pimbot_rl.cli", "train", "-m", f"manipulation={','.join(pk.JOBS)}", *jobs]
+    cmd += ["hydra/launcher=packed", f"hydra.sweep.dir={sweep}", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=sweep.parent, timeout=600)
 
 
