@@ -342,3 +342,18 @@ class SocialDilemmaEnv(EnvBase):
     def state(self) -> State:
         """The current core state of every episode of the batch (read-only view)."""
         return dict(self._state)
+
+    @property
+    def group_map(self) -> dict[str, list[str]]:
+        """TorchRL's multi-agent group map: one group, ``"agents"``, of ``agent_0 ... agent_{N-1}``.
+
+        Every per-agent entry lives under that group with the agent dim after the batch dims
+        (``("agents", "reward")``: ``[*B, N, 1]``), as TorchRL's ``MarlGroupMapType.ALL_IN_ONE_GROUP``
+        lays out a multi-agent env; the names are those of the PettingZoo adapter.
+
+        Examples:
+            >>> from pimbot_rl.envs import EscapeRoomEnv
+            >>> EscapeRoomEnv(3, 2).group_map
+            {'agents': ['agent_0', 'agent_1', 'agent_2']}
+        """
+        return {keys.AGENTS: [f"agent_{i}" for i in range(self.n_agents)]}

@@ -68,3 +68,37 @@ def test_robot_room_kind_and_old_import_path():
     ]
     for name in old_names:
         assert getattr(bullet_room, name) is getattr(bullet, name), name
+
+
+@pytest.mark.parametrize("name", ["er_2_1", "er_3_2", "er_4_2", "er_4_3", "ipd"])
+def test_every_abstract_preset_builds_by_name_as_the_cli_composes_it(name):
+    """Bug (fixed): ``make_env("er_2_1")`` said "unknown env kind"."""
+    from pimbot_rl import make_env as top_level
+    from pimbot_rl.config.compose import compose_config
+    from pimbot_rl.envs.registry import presets
+
+    assert name in presets()
+    env = top_level(name, batch_size=(3, 2))
+    e = compose_config([f"env={name}", "run_dir=unused"]).env
+    assert env.batch_size == (3, 2) and env.n_agents == e.n_agents and env.max_steps == e.max_steps
+    assert env.group_map == {"agents": [f"agent_{i}" for i in range(e.n_agents)]}
+    if e.game_info.has_lever:
+        assert env.core.min_at_lever == e.min_at_lever
+
+
+def test_a_preset_takes_overrides_and_refuses_unknown_options():
+    env = make_env("er_4_2", batch_size=2, min_at_lever=3, max_steps=7)
+    assert (env.n_agents, env.core.min_at_lever, env.max_steps) == (4, 3, 7)
+    with pytest.raises(
+        TypeError, match=r"unexpected keyword argument 'speed' \(the options of escape_room: none\)"
+    ):
+        make_env("er_2_1", speed=1)
+    with pytest.raises(ValueError, match="or a preset: bullet_er_2_1, bullet_er_4_2"):
+        make_env("er_5_9")
+
+
+@pytest.mark.skipif(not _has_pybullet, reason="needs pybullet")
+def test_a_robot_preset_merges_its_options_with_the_overrides():
+    env = make_env("bullet_er_2_1", batch_size=1, layout="triangle")
+    assert env.core.n_agents == 2 and type(env).__name__ == "BulletEscapeRoomEnv"
+    env.close()
