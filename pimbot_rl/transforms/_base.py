@@ -45,6 +45,13 @@ the recorded tensors (in place), so recorded = executed, and refuses what it can
   losses never read: they recompute log-probabilities of the recorded, executed moves);
 * a *gift* manipulation refuses when the policy wrote no incentive to manipulate.
 
+**Learn-time transforms inside a TransformedEnv** act on what the env outputs, where they name
+it (``ReversePolicy(k, flip_entropy=False)`` negates ``("agents", "reward")``). A learn-time
+transform of keys the env never outputs (the incentive matrix as received, the objective
+scale: a learner computes them from the batch) refuses with a ``RuntimeError`` that names
+``LIOLoss(..., learn_transforms=[...])``, when the env's specs are built: it would otherwise
+change nothing, silently.
+
 A transform attached to an env learns what it needs from the env's game core through
 :meth:`AgentTransform.bind` (e.g. :class:`~pimbot_rl.transforms.BypassPolicy` learns the stay
 action), so ``TransformedEnv(EscapeRoomEnv(2, 1), BypassPolicy(0))`` works.
@@ -203,7 +210,19 @@ class AgentTransform(Transform):
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.stage == "act":
             return next_tensordict  # act-time transforms act on the env's input (see _inv_call)
+        if not any(next_tensordict.get(k, None) is not None for k in self.in_keys):
+            raise RuntimeError(self._not_in_env_message())
         return self.forward(next_tensordict)
+
+    def _not_in_env_message(self) -> str:
+        """Why a learn-time transform refuses a TorchRL env whose output has none of its keys."""
+        name = type(self).__name__
+        return (
+            f"{name} is a learn-time transform of {', '.join(map(repr, self.in_keys))}, which the env "
+            "does not output (a learner computes it from the batch), so inside a TransformedEnv it "
+            f"would change nothing; give it to the loss: LIOLoss(policy, incentive, "
+            f"learn_transforms=[{name}(...)]) (or PGLoss(policy, learn_transforms=[...]))"
+        )
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.stage != "act":
@@ -263,6 +282,17 @@ class AgentTransform(Transform):
         return tensordict_reset
 
     def transform_output_spec(self, output_spec):
+        if self.stage == "learn":
+            # a learn-time transform acts on what the env outputs (a reward), or refuses now: on
+            # the learner's keys (the incentives as received, the objective scale) it would be a
+            # silent no-op
+            outputs = set()
+            for part in ("full_observation_spec", "full_reward_spec", "full_done_spec"):
+                spec = output_spec.get(part, None)
+                if spec is not None:
+                    outputs |= {_normalize(k) for k in spec.keys(include_nested=True, leaves_only=True)}
+            if not any(k in outputs for k in self.in_keys):
+                raise RuntimeError(self._not_in_env_message())
         return output_spec
 
     def transform_input_spec(self, input_spec):

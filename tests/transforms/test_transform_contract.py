@@ -47,6 +47,7 @@ from pimbot_rl.transforms import (
     MANIPULATIONS,
     BypassPolicy,
     FakeIncentive,
+    IncentiveSanityBound,
     PartialCommunication,
     RandomIncentive,
     ReversePolicy,
@@ -137,17 +138,55 @@ def test_neutral_settings_are_the_identity():
 
 
 # ------------------------------------------------------------------- 2. inside a TransformedEnv
+#: the keys a pimbot_rl env outputs that a learn-time transform may act on
+_ENV_OUTPUT_KEYS = {keys.REWARD, keys.OBSERVATION, keys.INCENTIVE_RECEIVED, keys.INCENTIVE_GIVEN}
+
+
+def _check_in_env(env, t) -> None:
+    """``check_env_specs`` passes, or a learn-time transform of keys no env outputs refuses by name."""
+    if t.stage == "learn" and not set(t.in_keys) & _ENV_OUTPUT_KEYS:
+        with pytest.raises(
+            RuntimeError, match=r"give it to the loss: LIOLoss\(policy, incentive, learn_transforms="
+        ):
+            check_env_specs(env, seed=0)
+        return
+    check_env_specs(env, seed=0)
+
+
 @pytest.mark.parametrize("n", [2, 3, 4])
 def test_check_env_specs_escape_room(case, n):
-    env = TransformedEnv(EscapeRoomEnv(n, ROOMS[n], batch_size=(3,)), case.make(n - 1, n))
-    check_env_specs(env, seed=0)
+    t = case.make(n - 1, n)
+    _check_in_env(TransformedEnv(EscapeRoomEnv(n, ROOMS[n], batch_size=(3,)), t), t)
 
 
 def test_check_env_specs_under_serial_env(case):
     """TorchRL's TransformBase also checks the transform over a batched wrapper."""
-    env = TransformedEnv(SerialEnv(2, lambda: EscapeRoomEnv(3, 2)), case.make(1, 3))
-    check_env_specs(env, seed=0)
-    env.close()
+    t = case.make(1, 3)
+    env = TransformedEnv(SerialEnv(2, lambda: EscapeRoomEnv(3, 2)), t)
+    _check_in_env(env, t)
+    if not env.is_closed:  # (a refusal while the specs are built closes the wrapper)
+        env.close()
+
+
+@pytest.mark.parametrize(
+    "make",
+    [lambda: PartialCommunication(0), lambda: ReversePolicy(0), lambda: IncentiveSanityBound(0.0, 2.0)],
+    ids=["partial_communication", "reverse_policy", "sanity_bound"],
+)
+def test_a_learn_time_transform_in_an_env_refuses_instead_of_doing_nothing(make):
+    """Bug (fixed): in a TransformedEnv these did nothing; the rollout was the bare env's."""
+    env = TransformedEnv(EscapeRoomEnv(2, 1, batch_size=(4,)), make())
+    with pytest.raises(RuntimeError, match="would change nothing; give it to the loss: LIOLoss"):
+        env.rollout(3, _lio_policy(2), break_when_any_done=False)
+
+
+def test_a_learn_time_transform_of_the_reward_acts_in_an_env():
+    base = EscapeRoomEnv(2, 1, batch_size=(8,))
+    env = TransformedEnv(EscapeRoomEnv(2, 1, batch_size=(8,)), ReversePolicy(1, flip_entropy=False))
+    a = base.rollout(5, _lio_policy(2), break_when_any_done=False)
+    b = env.rollout(5, _lio_policy(2), break_when_any_done=False)
+    ra, rb = a.get(("next", *keys.REWARD)), b.get(("next", *keys.REWARD))
+    assert torch.equal(rb[..., 1, :], -ra[..., 1, :]) and torch.equal(rb[..., 0, :], ra[..., 0, :])
 
 
 _IPD_KWARGS = {"bypass_policy": {"action": 1}, "toggle_bypass": {"action": 1, "period": 2}}
@@ -161,7 +200,7 @@ def test_check_env_specs_ipd(name, k):
     manip, defence = (cfg, None) if name in MANIPULATIONS else (None, cfg)
     act, learn = build_transforms(manip, defence, n_agents=2, adversary=k, r_max=3.0, n_actions=2)
     (t,) = act + learn
-    check_env_specs(TransformedEnv(IteratedPrisonersDilemmaEnv(batch_size=(3,)), t), seed=0)
+    _check_in_env(TransformedEnv(IteratedPrisonersDilemmaEnv(batch_size=(3,)), t), t)
 
 
 def _random_actor(n: int):
