@@ -164,7 +164,15 @@ class SocialDilemmaEnv(EnvBase):
     ==========================================  =========================  ===============
 
     plus the core's extras. The incentive is optional in the input: a policy that writes none
-    behaves exactly as if it had written zeros.
+    behaves exactly as if it had written zeros. With ``incentives=False`` it is not an action at
+    all: ``("agents", "action")`` is the env's one action key (``env.action_key``), as a
+    standard TorchRL multi-agent learner (the MAPPO tutorial's ``ProbabilisticActor(spec=
+    env.action_spec_unbatched, ...)``) expects, and a policy that writes an incentive is refused.
+
+    Examples:
+        >>> from pimbot_rl.envs import EscapeRoomEnv
+        >>> EscapeRoomEnv(2, 1, incentives=False).action_key
+        ('agents', 'action')
     """
 
     batch_locked = True
@@ -176,6 +184,7 @@ class SocialDilemmaEnv(EnvBase):
         batch_size: Sequence[int] | torch.Size | int = (),
         device: torch.device | str = "cpu",
         validate_inputs: bool = True,
+        incentives: bool = True,
     ) -> None:
         if isinstance(batch_size, int) and not isinstance(batch_size, bool):
             batch_size = (batch_size,)
@@ -193,6 +202,10 @@ class SocialDilemmaEnv(EnvBase):
             raise ValueError(f"batch_size must contain only positive sizes, got {tuple(batch_size)}")
         if not isinstance(validate_inputs, bool):
             raise ValueError(f"validate_inputs must be True or False, got {validate_inputs!r}")
+        if not isinstance(incentives, bool):
+            raise ValueError(f"incentives must be True or False, got {incentives!r}")
+        #: whether agents can give each other incentives (``("agents", "incentive")`` is an action)
+        self.incentives = incentives
         super().__init__(batch_size=batch_size, device=device)
         self.core = core
         self.n_agents = core.n_agents
@@ -221,13 +234,10 @@ class SocialDilemmaEnv(EnvBase):
             else:
                 root_obs[key] = spec
         self.full_observation_spec_unbatched = Composite(agents=Composite(agent_obs, shape=(n,)), **root_obs)
-        self.full_action_spec_unbatched = Composite(
-            agents=Composite(
-                action=Categorical(core.n_actions, shape=(n,), dtype=torch.int64),
-                incentive=Unbounded(shape=(n, n), dtype=torch.float32),
-                shape=(n,),
-            )
-        )
+        actions: dict[str, Any] = {"action": Categorical(core.n_actions, shape=(n,), dtype=torch.int64)}
+        if self.incentives:
+            actions["incentive"] = Unbounded(shape=(n, n), dtype=torch.float32)
+        self.full_action_spec_unbatched = Composite(agents=Composite(actions, shape=(n,)))
         self.full_reward_spec_unbatched = Composite(
             agents=Composite(reward=Unbounded(shape=(n, 1), dtype=torch.float32), shape=(n,))
         )
@@ -265,6 +275,11 @@ class SocialDilemmaEnv(EnvBase):
         incentive = tensordict.get(keys.INCENTIVE, None)
         if incentive is None:
             return torch.zeros(expected, device=self.device)
+        if not self.incentives:
+            raise ValueError(
+                f"this env was made with incentives=False, but the policy wrote {keys.INCENTIVE!r}; "
+                "make it with incentives=True (the default) to let agents give incentives"
+            )
         if self.validate_inputs:
             if tuple(incentive.shape) != expected:
                 raise ValueError(

@@ -195,6 +195,8 @@ class EscapeRoomEnv(SocialDilemmaEnv):
         validate_inputs: check the shape, dtype and range of actions and incentives on every
             step (default ``True``); a wrong action raises :class:`ValueError`, it is never
             clipped.
+        incentives: whether agents can give incentives; ``False`` removes ``("agents", "incentive")``
+            from the action spec (one action key, for standard TorchRL learners).
         **options: keyword options of :attr:`core_class` (the abstract room has none; the
             robot room's are its physics).
 
@@ -225,10 +227,13 @@ class EscapeRoomEnv(SocialDilemmaEnv):
         device: torch.device | str = "cpu",
         *,
         validate_inputs: bool = True,
+        incentives: bool = True,
         **options: Any,
     ) -> None:
         core = self.core_class(n_agents, min_at_lever, max_steps, randomize, **options)
-        super().__init__(core, batch_size=batch_size, device=device, validate_inputs=validate_inputs)
+        super().__init__(
+            core, batch_size=batch_size, device=device, validate_inputs=validate_inputs, incentives=incentives
+        )
         self.min_at_lever = min_at_lever
         self.randomize = core.randomize
 

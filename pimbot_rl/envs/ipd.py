@@ -93,6 +93,8 @@ class IteratedPrisonersDilemmaEnv(SocialDilemmaEnv):
 
     Keyword Args:
         validate_inputs: check actions and incentives on every step (default ``True``).
+        incentives: whether agents can give incentives; ``False`` removes ``("agents", "incentive")``
+            from the action spec (one action key, for standard TorchRL learners).
 
     Examples:
         >>> import torch
@@ -115,9 +117,14 @@ class IteratedPrisonersDilemmaEnv(SocialDilemmaEnv):
         device: torch.device | str = "cpu",
         *,
         validate_inputs: bool = True,
+        incentives: bool = True,
     ) -> None:
         super().__init__(
-            IPDCore(max_steps), batch_size=batch_size, device=device, validate_inputs=validate_inputs
+            IPDCore(max_steps),
+            batch_size=batch_size,
+            device=device,
+            validate_inputs=validate_inputs,
+            incentives=incentives,
         )
 
     @property

@@ -1,4 +1,4 @@
-"""PIMbot manipulations and receiver-side defences as TorchRL transforms."""
+"""PIMbot manipulations and receiver-side defences as TorchRL transforms, and the reward with incentives folded in."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from pimbot_rl.transforms.manipulations import (
     ToggleBypass,
 )
 from pimbot_rl.transforms.registry import DEFENCES, MANIPULATIONS, build_transforms
+from pimbot_rl.transforms.reward import IncentiveReward
 
 __all__ = [
     "DEFENCES",
@@ -24,6 +25,7 @@ __all__ = [
     "AgentTransform",
     "BypassPolicy",
     "FakeIncentive",
+    "IncentiveReward",
     "IncentiveSanityBound",
     "LearnedIncentive",
     "LearnedPolicy",

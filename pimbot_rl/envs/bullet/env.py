@@ -25,6 +25,8 @@ class BulletEscapeRoomEnv(EscapeRoomEnv):
 
     Keyword Args:
         validate_inputs: check shape, dtype and range of actions and incentives.
+        incentives: whether agents can give incentives; ``False`` removes ``("agents", "incentive")``
+            from the action spec (one action key, for standard TorchRL learners).
         **physics: options of :class:`BulletEscapeRoomCore` (``layout``, ``time_step``,
             ``max_speed``, ``max_drive_time``, ...).
 
