@@ -30,6 +30,7 @@ from pimbot_rl import keys
 from pimbot_rl.envs import EscapeRoomEnv
 from pimbot_rl.modules import IncentiveNet, PolicyNet, make_lio_policy
 from pimbot_rl.objectives import LIOLoss, functional
+from pimbot_rl.objectives.episodes import first_episode
 from pimbot_rl.transforms import AgentTransform
 
 
@@ -93,9 +94,12 @@ def main() -> None:
 
     for episode in range(1, args.episodes + 1):
         eps = max(0.1, 0.5 - 0.4 * (episode - 1) / 1000)
-        tau = env.rollout(5, acting(policy, eps), break_when_any_done=False)
+        # learn from the first episode of each row (one episode per seed), as the trainer does
+        tau = first_episode(env.rollout(5, acting(policy, eps), break_when_any_done=False))
         la = loss.lookahead(tau)
-        tau_hat = env.rollout(5, acting(loss.acting_policy(la), eps), break_when_any_done=False)
+        tau_hat = first_episode(
+            env.rollout(5, acting(loss.acting_policy(la), eps), break_when_any_done=False)
+        )
         out = loss(TensorDict(pre=tau, post=tau_hat, batch_size=[]), lookahead=la)
         g_inc = torch.autograd.grad(out["loss_incentive"], eta, retain_graph=True)
         g_cost = torch.autograd.grad(out["loss_cost"], eta)

@@ -43,6 +43,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from pimbot_rl.envs import EscapeRoomEnv
 from pimbot_rl.modules import IncentiveNet, PolicyNet, make_lio_policy
 from pimbot_rl.objectives import LIOLoss, functional
+from pimbot_rl.objectives.episodes import first_episode
 
 
 @dataclass
@@ -142,11 +143,14 @@ def main() -> None:
         policy.epsilon.fill_(args.epsilon_start + frac * (args.epsilon_end - args.epsilon_start))
         # 1. act with θ: the policy samples, the incentive function pays on the joint action
         tau = env.rollout(env.max_steps, make_lio_policy(policy, incentive), break_when_any_done=False)
+        first_episode(tau)  # learn from each row's first episode, as the trainer (and LIO) do
         # 2. the differentiable inner step θ̂ = θ + β ∇θ J(θ, η) of every recipient
         la = loss.lookahead(tau)
         # 3. act with θ̂ (a copy of the policy; θ itself moves only at step 5)
         pol_hat = loss.acting_policy(la)
-        tau_hat = env.rollout(env.max_steps, make_lio_policy(pol_hat, incentive), break_when_any_done=False)
+        tau_hat = first_episode(
+            env.rollout(env.max_steps, make_lio_policy(pol_hat, incentive), break_when_any_done=False)
+        )
         # 4. each giver's loss through θ̂ on its return in τ̂, and the cost of giving on τ: two Adams on η
         out = loss(TensorDict(pre=tau, post=tau_hat, batch_size=[]), lookahead=la)
         g_inc = torch.autograd.grad(out["loss_incentive"], eta, retain_graph=True)

@@ -108,6 +108,7 @@ def main() -> None:
             t.update(tau)  # the defences' online statistics, from what was actually sent
         la = loss.lookahead(tau)
         tau_hat = env.rollout(env.max_steps, acting(loss.acting_policy(la), eps), break_when_any_done=False)
+        tau_hat["valid"] = functional.valid_mask(tau_hat["next", "done"])
         out = loss(TensorDict(pre=tau, post=tau_hat, batch_size=[]), lookahead=la)
         g_inc = torch.autograd.grad(out["loss_incentive"], eta, retain_graph=True)
         g_cost = torch.autograd.grad(out["loss_cost"], eta)

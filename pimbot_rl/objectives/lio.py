@@ -110,6 +110,9 @@ class LIOLoss(PGLoss):
             current ε; ``0.0``: the plain softmax, as the reference code).
         cost_units: ``"incentive"`` (default) charges the incentives sent; ``"sigmoid"`` the
             sigmoid output before ×R_max (the reference code, ``1/R_max`` of the former).
+        incomplete_episodes: on a batch laid out one episode per row (a collector's,
+            :meth:`~pimbot_rl.objectives.PGLoss.episodes`), ``"drop"`` (default) or ``"error"``
+            for the steps of episodes the batch cuts off.
 
     Loss entries (summed over seeds and agents, averaged over the episodes of a seed):
     ``loss_incentive`` (step η with it; its graph also reaches θ), ``loss_cost`` (step η with
@@ -176,6 +179,7 @@ class LIOLoss(PGLoss):
         incentive_update: str = "own",
         outer_epsilon: float | None = None,
         cost_units: str = "incentive",
+        incomplete_episodes: str = "drop",
     ) -> None:
         # every argument is checked before PGLoss registers anything, in the order of the signature
         if lookahead_mode not in LOOKAHEAD_MODES:
@@ -228,7 +232,11 @@ class LIOLoss(PGLoss):
             )
 
         super().__init__(
-            actor_network, gamma=gamma, entropy_coeff=entropy_coeff, learn_transforms=learn_transforms
+            actor_network,
+            gamma=gamma,
+            entropy_coeff=entropy_coeff,
+            learn_transforms=learn_transforms,
+            incomplete_episodes=incomplete_episodes,
         )
         self.lookahead_mode = lookahead_mode
         self.incentive_update = incentive_update
@@ -262,7 +270,7 @@ class LIOLoss(PGLoss):
         return ActPipeline(self.act_transforms).replay(obs, action, inc, recorded)
 
     def recompute_incentive(self, td: TensorDictBase) -> torch.Tensor:
-        """Incentives sent on ``td``, recomputed from η (with graph) after act-time replay."""
+        """Incentives sent on every step of ``td`` (its layout), recomputed from η (with graph) after act-time replay."""
         obs, action, _, _ = self._read(td)
         return self._incentives(td, obs, action)
 
@@ -332,6 +340,7 @@ class LIOLoss(PGLoss):
         J on the learning reward (extrinsic + incentives received, recomputed from η), every
         learn-time transform applied.
         """
+        td, _ = self.episodes(td)
         obs, action, reward, valid = self._read(td)
         params = self.policy_net.parameter_list() if params is None else params
         return self._actual_objective(params, obs, action, reward, valid, self._incentives(td, obs, action))
@@ -345,6 +354,7 @@ class LIOLoss(PGLoss):
         only): what the coupled update needs, since :meth:`giver_losses` rebuilds the graph for
         every giver.
         """
+        tau, _ = self.episodes(tau)
         obs, action, reward, valid = self._read(tau)
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
             inc = self._incentives(tau, obs, action)
@@ -488,6 +498,7 @@ class LIOLoss(PGLoss):
 
     def incentive_loss(self, post: TensorDictBase, lookahead: Lookahead) -> torch.Tensor:
         """Σ_i loss_i, loss_i = -Σ_{j≠i} Σ_t log π_θ̂j(â_t^j | ô_t^j) · Ĝ_t^{i,env}(τ̂)."""
+        post, _ = self.episodes(post)
         if lookahead.inner is not None:
             return self._first_order_incentive_loss(post, lookahead)
         obs, action, reward, valid = self._read(post)
@@ -497,7 +508,7 @@ class LIOLoss(PGLoss):
         """Σ_i Σ_t γ^t Σ_{j≠i} |r_ηi^j(t)| on τ, times ``cost_coeff``."""
         if R.all_zero(self.cost_coeff):
             return torch.zeros((), dtype=lookahead.incentive.dtype, device=lookahead.incentive.device)
-        _, _, _, valid = self._read(tau)
+        _, _, _, valid = self._read(self.episodes(tau)[0])
         return self._cost(lookahead.incentive, valid).sum()
 
     def _cost(self, inc: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -535,8 +546,8 @@ class LIOLoss(PGLoss):
         """
         if isinstance(giver, bool) or not isinstance(giver, int) or not 0 <= giver < self.n_agents:
             raise ValueError(f"giver must be an agent index in [0, {self.n_agents}), got {giver!r}")
-        pre = tensordict.get(self.tensor_keys.pre)
-        post = tensordict.get(self.tensor_keys.post)
+        pre, _ = self.episodes(tensordict.get(self.tensor_keys.pre))
+        post, _ = self.episodes(tensordict.get(self.tensor_keys.post))
         obs, action, reward, valid = self._read(pre)
         inc = self._incentives(pre, obs, action)
         theta = self.policy_net.parameter_list() if policy_params is None else list(policy_params)
@@ -604,12 +615,16 @@ class LIOLoss(PGLoss):
             lookahead: the result of :meth:`lookahead` on τ, if already computed (the trainer
                 needs it to collect τ̂); recomputed otherwise.
         """
-        pre = tensordict.get(self.tensor_keys.pre)
-        post = tensordict.get(self.tensor_keys.post)
+        pre, pre_layout = self.episodes(tensordict.get(self.tensor_keys.pre))
+        post, post_layout = self.episodes(tensordict.get(self.tensor_keys.post))
         la = lookahead if lookahead is not None else self.lookahead(pre)
         loss_incentive = self.incentive_loss(post, la)
         loss_cost = self.cost_loss(la, pre)
         out = {"loss_actor": -la.objective.sum(), "loss_incentive": loss_incentive, "loss_cost": loss_cost}
+        for name, layout in (("pre", pre_layout), ("post", post_layout)):
+            if layout is not None:  # a batch laid out one episode per row: what it used, what it left out
+                out[f"{name}_episodes"] = torch.tensor(layout.episodes)
+                out[f"{name}_frames_dropped"] = torch.tensor(layout.frames_dropped)
         if self.diagnostics:
             with torch.no_grad():
                 _, _, _, valid = self._read(pre)

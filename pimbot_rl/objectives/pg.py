@@ -21,6 +21,7 @@ from pimbot_rl import keys
 from pimbot_rl.modules import rows as R
 from pimbot_rl.modules.interfaces import FunctionalPolicy, find_submodule
 from pimbot_rl.objectives import functional as F
+from pimbot_rl.objectives.episodes import INCOMPLETE, EpisodeLayout, align_episodes, needs_alignment
 from pimbot_rl.transforms.groups import apply_chain
 
 
@@ -40,6 +41,9 @@ class PGLoss(LossModule):
             policy's ``param_shape``, :mod:`pimbot_rl.modules.rows`).
         learn_transforms: learn-time manipulations (reverse policy) applied to what the agents
             learn from (there are no incentives in this baseline).
+        incomplete_episodes: on a batch laid out one episode per row (:meth:`episodes`), what to
+            do with the steps of episodes the batch cuts off, whose reward-to-go needs steps after
+            it: ``"drop"`` them (the default; reported as ``frames_dropped``) or ``"error"``.
 
     Examples:
         >>> import torch
@@ -62,10 +66,12 @@ class PGLoss(LossModule):
             observation: per-agent observation. Defaults to ``("agents", "observation")``.
             action: executed joint action. Defaults to ``("agents", "action")``.
             reward: extrinsic reward, read under ``"next"``. Defaults to ``("agents", "reward")``.
-            done: done flag, read under ``"next"``; only the first episode of each row is used.
-                Defaults to ``"done"``.
-            valid: optional ``[*B, T]`` mask of valid steps overriding ``done``. Defaults to
-                ``"valid"``.
+            done: done flag, read under ``"next"``. Defaults to ``"done"``.
+            valid: optional ``[*B, T]`` mask of the real steps of a batch laid out one episode
+                per row (what the trainer records). Without it, a batch that holds anything but
+                one episode per row from its reset (a collector's: several episodes a row, the
+                first begun in the previous batch) is laid out so by
+                :func:`~pimbot_rl.objectives.episodes.align_episodes`. Defaults to ``"valid"``.
         """
 
         observation: NestedKey = keys.OBSERVATION
@@ -88,7 +94,12 @@ class PGLoss(LossModule):
         gamma: float = 0.99,
         entropy_coeff: R.RowValue = 0.01,
         learn_transforms: Sequence[Transform] = (),
+        incomplete_episodes: str = "drop",
     ) -> None:
+        if incomplete_episodes not in INCOMPLETE:
+            raise ValueError(
+                f"incomplete_episodes must be one of {', '.join(INCOMPLETE)}, got {incomplete_episodes!r}"
+            )
         super().__init__()
         policy_net: FunctionalPolicy = find_submodule(actor_network, FunctionalPolicy, "actor_network")
         F.check_coefficients(policy_net.param_shape, gamma=gamma, entropy_coeff=entropy_coeff)
@@ -99,11 +110,27 @@ class PGLoss(LossModule):
         self.learn_transforms = list(learn_transforms)
         self.n_agents = self.policy_net.n_agents
         self.n_param_dims = len(self.policy_net.param_shape)
+        self.incomplete_episodes = incomplete_episodes
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:  # REINFORCE returns, no value estimator
         pass
 
     # ------------------------------------------------------------------ data
+    def episodes(self, td: TensorDictBase) -> tuple[TensorDictBase, EpisodeLayout | None]:
+        """``td`` as the loss reads it, and what was left out of it (``None``: used as it is).
+
+        A batch with ``"valid"``, or one that holds exactly one episode per row from its reset,
+        is used as it is; any other (a collector's) is laid out one episode per row by
+        :func:`~pimbot_rl.objectives.episodes.align_episodes`: every complete episode is used,
+        and the steps of episodes the batch cuts off are left out (``incomplete_episodes=
+        "drop"``, counted in the layout and in :meth:`forward`'s ``frames_dropped``) or refused
+        (``"error"``).
+        """
+        k = self.tensor_keys
+        if td.get(k.valid, None) is not None or not needs_alignment(td, k.done):
+            return td, None
+        return align_episodes(td, self.n_param_dims, incomplete=self.incomplete_episodes, done_key=k.done)
+
     def _read(self, td: TensorDictBase):
         """``(obs, action, reward, valid)`` of a rollout.
 
@@ -163,6 +190,7 @@ class PGLoss(LossModule):
 
     def objective(self, td: TensorDictBase, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
         """Per-agent objective ``[*P, N]`` on the extrinsic reward (with graph to the policy parameters)."""
+        td, _ = self.episodes(td)
         obs, action, reward, valid = self._read(td)
         scale = None
         if self.learn_transforms:
@@ -175,6 +203,16 @@ class PGLoss(LossModule):
         return self._inner_objective(params, obs, action, reward, valid, scale, self.n_param_dims)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """``loss_actor`` (``-Σ`` of :meth:`objective`) and the diagnostic ``objective_mean``."""
-        j = self.objective(tensordict)
-        return TensorDict({"loss_actor": -j.sum(), "objective_mean": j.detach().mean()}, batch_size=[])
+        """``loss_actor`` (``-Σ`` of :meth:`objective`) and the diagnostic ``objective_mean``.
+
+        On a batch that had to be laid out one episode per row (:meth:`episodes`) it adds
+        ``episodes`` (the complete episodes used) and ``frames_dropped`` (steps of episodes the
+        batch cut off, left out).
+        """
+        td, layout = self.episodes(tensordict)
+        j = self.objective(td)
+        out = {"loss_actor": -j.sum(), "objective_mean": j.detach().mean()}
+        if layout is not None:
+            out["episodes"] = torch.tensor(layout.episodes)
+            out["frames_dropped"] = torch.tensor(layout.frames_dropped)
+        return TensorDict(out, batch_size=[])

@@ -45,6 +45,7 @@ from tensordict import TensorDictBase
 from pimbot_rl import keys
 from pimbot_rl.envs import rules
 from pimbot_rl.envs.games import GAMES, game_of
+from pimbot_rl.objectives.episodes import align_episodes, needs_alignment
 
 #: the actions of each game by index, as the ``received_<i>_<action>`` columns name them
 ACTION_NAMES: dict[str, tuple[str, ...]] = {name: g.action_names for name, g in GAMES.items()}
@@ -95,7 +96,10 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
 
     Args:
         td: a rollout ``[*P, *E, T]`` as produced by :func:`pimbot_rl.trainers.rollout.rollout`
-            (``"valid"`` marks the steps of each episode).
+            (``"valid"`` marks the steps of each episode), or any batch without ``"valid"``
+            (``env.rollout``'s, a collector's): its complete episodes are laid out one per row
+            (:func:`~pimbot_rl.objectives.episodes.align_episodes`) and each slice averages over
+            its own; steps of episodes the batch cuts off are not counted.
         game: ``"escape_room"`` or ``"ipd"``.
         n_param_dims: number of leading seed dims to keep (``P``).
 
@@ -114,6 +118,13 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
         >>> m["collective_return"].shape, bool((m["success_rate"] <= 1).all())
         (torch.Size([3]), True)
     """
+    ep_mask = None
+    if td.get("valid", None) is None:  # env.rollout or a collector: its episodes, one per row
+        if needs_alignment(td):
+            td, _ = align_episodes(td, n_param_dims, ragged=True)
+            ep_mask = td.get("valid").any(-1).to(torch.float32)  # [*P, E]: padding has no valid step
+        else:
+            td = td.clone(False).set("valid", torch.ones(td.batch_size, dtype=torch.bool, device=td.device))
     valid = td.get("valid").to(torch.float32)  # [*P, *E, T]
     ep_dims = tuple(range(n_param_dims, valid.dim() - 1))
     reward = td.get(("next", *keys.REWARD)).squeeze(-1)  # [*P, *E, T, N]
@@ -126,6 +137,9 @@ def episode_metrics(td: TensorDictBase, game: str, n_param_dims: int = 1) -> dic
         per_step_norm = valid.sum(-1, keepdim=True).clamp(min=1).unsqueeze(-1)
 
     def ep_mean(x: torch.Tensor) -> torch.Tensor:
+        if ep_mask is not None:  # the mean over each slice's own episodes
+            m = ep_mask.view(*ep_mask.shape, *([1] * (x.dim() - ep_mask.dim())))
+            return (x * m).sum(dim=ep_dims) / m.sum(dim=ep_dims).clamp(min=1)
         return x.mean(dim=ep_dims) if ep_dims else x
 
     ret = ep_mean(((reward * mask).sum(-2, keepdim=True) / per_step_norm).squeeze(-2))  # [*P, N]

@@ -15,6 +15,7 @@ from pimbot_rl import keys
 from pimbot_rl.envs import EscapeRoomEnv
 from pimbot_rl.modules import IncentiveNet, PolicyNet
 from pimbot_rl.objectives import LIOLoss, PGLoss
+from pimbot_rl.objectives.episodes import first_episode
 from pimbot_rl.transforms import ActionContrastTrust, FakeIncentive, IncentiveSanityBound
 
 OFF2 = 1 - torch.eye(2)
@@ -100,7 +101,7 @@ def test_sanity_bound_turns_a_fake_incentive_into_r_max_in_lio():
         td.set(keys.ACTION, torch.randint(0, 3, (8, 3), generator=g))
         return td
 
-    tau = env.rollout(5, policy, break_when_any_done=False).apply(
+    tau = first_episode(env.rollout(5, policy, break_when_any_done=False)).apply(
         lambda x: x.double() if x.is_floating_point() else x
     )
     defended = LIOLoss(
@@ -314,7 +315,7 @@ def test_contrast_trust_in_lio_loss_per_seed():
         td.set(keys.ACTION, torch.randint(0, 3, (s, e, 2), generator=g))
         return td
 
-    tau = env.rollout(5, policy, break_when_any_done=False).apply(
+    tau = first_episode(env.rollout(5, policy, break_when_any_done=False)).apply(
         lambda x: x.double() if x.is_floating_point() else x
     )
     a = torch.randint(0, 3, (s, 100, 5, 2), generator=g)
