@@ -25,3 +25,18 @@ def test_the_old_schema_path_is_the_schema():
     from pimbot_rl.trainers import TrainConfig
 
     assert old is schema and TrainConfig is schema.TrainConfig
+
+
+def test_no_module_imports_itself_back_at_run_time():
+    """Not even through imports deferred into functions (``tools/import_graph.py`` counts them):
+    ``transforms._base -> act -> groups -> _base`` was the last such circle."""
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "import_graph.py")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "circles between modules (0):" in out.stdout, out.stdout
+    assert "circles between parts: none" in out.stdout, out.stdout

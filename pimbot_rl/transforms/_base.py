@@ -75,7 +75,6 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from pimbot_rl import keys
-from pimbot_rl.transforms.act import is_move_transform
 
 
 def check_agent(agent: Any, n_agents: int | None = None, name: str = "agent") -> int:
@@ -311,6 +310,11 @@ class AgentTransform(Transform):
 
     def _repr_params(self) -> dict[str, Any]:
         return {"agent": self.agent}
+
+
+def is_move_transform(transform) -> bool:
+    """Whether an act-time transform rewrites the move (it writes ``("agents", "action")``)."""
+    return keys.ACTION in tuple(getattr(transform, "out_keys", ()))
 
 
 def _normalize(key: NestedKey) -> NestedKey:

@@ -24,6 +24,8 @@ from typing import NamedTuple
 import torch
 
 from pimbot_rl import keys
+from pimbot_rl.transforms._base import is_move_transform
+from pimbot_rl.transforms.groups import apply_chain
 
 Sampler = Callable[[torch.Tensor], torch.Tensor]
 """``obs [*B, N, D] -> sampled moves [*B, N]`` (int64)."""
@@ -40,11 +42,6 @@ class ActStep(NamedTuple):
     """``[*B, N, N]`` the incentives actually sent (row = giver)."""
     intended: torch.Tensor | None
     """``[*B, N]`` the sampled moves when a move manipulation rewrote them, else ``None``."""
-
-
-def is_move_transform(transform) -> bool:
-    """Whether an act-time transform rewrites the move (it writes ``("agents", "action")``)."""
-    return keys.ACTION in tuple(getattr(transform, "out_keys", ()))
 
 
 class ActPipeline:
@@ -79,16 +76,12 @@ class ActPipeline:
         """Step 2: the executed joint action (``sampled`` itself when nothing rewrites it)."""
         if not self.move:
             return sampled
-        from pimbot_rl.transforms.groups import apply_chain  # (groups builds on this module)
-
         return apply_chain(self.move, {keys.OBSERVATION: obs, keys.ACTION: sampled})[keys.ACTION]
 
     def gifts(self, obs: torch.Tensor, action: torch.Tensor, incentive: torch.Tensor) -> torch.Tensor:
         """Step 4: the incentives sent, from the incentives computed on the executed ``action``."""
         if not self.gift:
             return incentive
-        from pimbot_rl.transforms.groups import apply_chain  # (groups builds on this module)
-
         data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: incentive}
         return apply_chain(self.gift, data)[keys.INCENTIVE]
 
@@ -119,8 +112,6 @@ class ActPipeline:
         """
         if not self.gift:
             return incentive
-        from pimbot_rl.transforms.groups import apply_chain  # (groups builds on this module)
-
         data = {keys.OBSERVATION: obs, keys.ACTION: action, keys.INCENTIVE: incentive}
         return apply_chain(self.gift, data, replay=True, recorded=recorded)[keys.INCENTIVE]
 
