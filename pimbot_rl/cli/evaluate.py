@@ -123,7 +123,11 @@ def cmd_evaluate(argv: Sequence[str]) -> None:
         cfg_dict["env"] = other.to_dict()["env"]
     if n_eval is not None:
         cfg_dict["n_eval"] = n_eval
-    cfg_dict.update(run_dir=str(run_dir / "evaluate"), overwrite=True, resume=False, progress=False)
+    # run-only fields of this evaluation: one torch thread wherever the run was trained (a run of
+    # threads=8 evaluates on a 2-core laptop), nothing written beside the run
+    cfg_dict.update(
+        run_dir=str(run_dir / "evaluate"), overwrite=True, resume=False, progress=False, threads=1
+    )
     try:
         cfg = TrainConfig.from_dict(cfg_dict).validate()
         trainer = Trainer(cfg)

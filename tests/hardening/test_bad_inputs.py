@@ -322,3 +322,17 @@ def test_resume_cuts_the_logger_files_back_and_overwrite_clears_them(tmp_path):
     logged = sorted(p.relative_to(run) for p in run.glob("logs/**/success_rate.csv"))
     assert len(logged) == 1  # the new run's only
     assert [int(line.split(",")[0]) for line in (run / logged[0]).read_text().splitlines()] == [5, 10, 15, 20]
+
+
+def test_a_run_trained_with_more_threads_than_here_still_evaluates(tmp_path, trained):
+    """``threads`` is checked against this machine's cores where a run trains; evaluating a run
+    trained elsewhere with more threads must not trip over it."""
+    import yaml
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    cfg["threads"] = limits.usable_cores() + 3
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    code, out, err = cli(["evaluate", str(run)])
+    assert code == 0 and "success" in out, err
