@@ -99,15 +99,13 @@ def _cost(cfgs: Sequence[Any]) -> float:
     lookaheads) counts 2.3× (measured on an earlier calibration). Only the ratios between
     packs matter (:func:`plan_packs`).
     """
+    from pimbot_rl.learners import learner_class
+
     c = cfgs[0]
     rows = sum(len(x.seed_list) for x in cfgs)
     n = c.env.n_agents
-    if c.algorithm.name == "lio":
-        fixed, per_row, per_job = 9.4, 0.068 * (n / 2) ** 1.6, 1.5 * (n / 2) ** 0.55
-        if c.algorithm.incentive_update == "coupled" and n > 2:
-            fixed, per_row, per_job = 2.3 * fixed, 2.3 * per_row, 2.3 * per_job
-    else:
-        fixed, per_row, per_job = 3.0, 0.05 * (n / 2) ** 1.6, 1.0 * (n / 2) ** 0.55
+    fixed, per_row, per_job = learner_class(c.algorithm.name).iteration_cost(c)  # at two agents
+    per_row, per_job = per_row * (n / 2) ** 1.6, per_job * (n / 2) ** 0.55
     if c.env.kind == "ipd":  # its networks are a quarter of the Escape Room's
         fixed, per_row, per_job = 0.9 * fixed, 0.3 * per_row, 0.8 * per_job
     ms = fixed + per_row * rows + per_job * len(cfgs)

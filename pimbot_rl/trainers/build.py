@@ -1,8 +1,8 @@
 """Build what a :class:`~pimbot_rl.trainers.Trainer` trains with, from a :class:`TrainConfig`.
 
-:func:`build_learner` makes the game core, the policy and incentive networks (one set of
-parameters per seed), the adversary's manipulations and the receivers' defences, the loss and
-the incentive optimisers; :func:`build_callbacks` makes the loggers, progress bar and video
+:func:`build_learner` makes the game core, the policy (one set of parameters per seed), the
+adversary's manipulations and the receivers' defences, and the learner of the config (its other
+networks, loss and optimisers: :mod:`pimbot_rl.learners`); :func:`build_callbacks` makes the loggers, progress bar and video
 the config asks for. Invalid arguments become a :class:`ConfigError` naming the field.
 
 The numeric hyperparameters of :data:`ROW_ALGORITHM_FIELDS` may differ from row to row (the
@@ -15,20 +15,16 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 
-from pimbot_rl import keys
 from pimbot_rl.config.schema import AlgorithmConfig, ConfigError, TrainConfig
 from pimbot_rl.envs import GameCore
 from pimbot_rl.envs.registry import make_core
+from pimbot_rl.learners import Learner, learner_class
 from pimbot_rl.modules import rows as R
-from pimbot_rl.modules.lio import IncentiveNet, PolicyNet
-from pimbot_rl.objectives.lio import LIOLoss
-from pimbot_rl.objectives.pg import PGLoss
-from pimbot_rl.objectives.updates import IncentiveUpdater
+from pimbot_rl.modules.lio import PolicyNet
 from pimbot_rl.trainers import limits
 from pimbot_rl.trainers.callbacks import Callback, EvalVideoCallback, LoggerCallback, ProgressBar
 from pimbot_rl.transforms import AgentTransform
@@ -69,19 +65,6 @@ def row_hyperparameters(
     return {name: R.per_row([getattr(a, name) for a in algorithms], device=device) for name in _ROW_VALUES}
 
 
-@dataclass
-class Learner:
-    """The trained pieces of a run and what updates them (``incentive``/``updater``: LIO only)."""
-
-    core: GameCore
-    policy: PolicyNet
-    incentive: IncentiveNet | None
-    act_transforms: list[AgentTransform]
-    learn_transforms: list[AgentTransform]
-    loss: LIOLoss | PGLoss
-    updater: IncentiveUpdater | None
-
-
 def build_core(cfg: TrainConfig) -> GameCore:
     """The game core of ``cfg.env``; a kind or option the registry refuses raises ``ConfigError``."""
     e = cfg.env
@@ -118,15 +101,21 @@ def build_learner(
     transforms: tuple[list[AgentTransform], list[AgentTransform]] | None = None,
     hparams: dict[str, Any] | None = None,
 ) -> Learner:
-    """Everything ``cfg`` trains, for its seeds, on ``device``.
+    """The :class:`~pimbot_rl.learners.Learner` of ``cfg.algorithm.name``, for its seeds, on ``device``.
 
-    Seed ``s`` initialises its policy and then its incentive network from one generator
-    seeded with ``s``, so a seed's initial weights do not depend on the other seeds.
-    ``seeds`` / ``transforms`` (act, learn) replace the config's (a packed trainer's rows and
-    its groups' transforms, :mod:`pimbot_rl.trainers.packed`), and ``hparams`` (of
-    :func:`row_hyperparameters`, one value per row) the config's values of those fields.
+    The trainer builds what every learner has: the game core, the run's manipulations and
+    defences, and the policy (one set of parameters per seed); the learner (:data:`~pimbot_rl.
+    learners.LEARNERS`) builds the rest. Seed ``s`` initialises its policy, then the learner's
+    other networks, from one generator seeded with ``s``, so a seed's initial weights do not
+    depend on the other seeds. ``seeds`` / ``transforms`` (act, learn) replace the config's (a
+    packed trainer's rows and its groups' transforms, :mod:`pimbot_rl.trainers.packed`), and
+    ``hparams`` (of :func:`row_hyperparameters`, one value per row) the config's values.
     """
     a = cfg.algorithm
+    try:
+        cls = learner_class(a.name)
+    except ValueError as err:
+        raise ConfigError(f"algorithm.name: {err}") from None
     seeds = cfg.seed_list if seeds is None else [int(s) for s in seeds]
     h = row_hyperparameters([a], device) if hparams is None else hparams
     core = build_core(cfg)
@@ -142,57 +131,26 @@ def build_learner(
     )
     limits.check_memory(held, limits.run_size(dataclasses.replace(cfg, seeds=seeds)))
     gens = [torch.Generator().manual_seed(int(s) & 0x7FFFFFFFFFFFFFFF) for s in seeds]
-    shape = (len(seeds),)
     policy = PolicyNet(
         core.obs_dim,
         core.n_actions,
         core.n_agents,
         a.policy_hidden,
-        shape,
+        (len(seeds),),
         epsilon=h["epsilon_start"],
         generators=gens,
     ).to(device)
     act_transforms, learn_transforms = build_run_transforms(cfg, core) if transforms is None else transforms
-    if a.name != "lio":
-        if any(keys.OUTER_REWARD in tuple(getattr(t, "in_keys", ()) or ()) for t in learn_transforms):
-            raise ConfigError(
-                f"manipulation={cfg.manipulation['name']}: it trains the adversary's incentive function, "
-                f"which algorithm={a.name} does not have; use algorithm=lio or lio_reference"
-            )
-        loss = PGLoss(
-            policy, gamma=a.gamma, entropy_coeff=h["entropy_coeff"], learn_transforms=learn_transforms
-        )
-        return Learner(core, policy, None, act_transforms, learn_transforms, loss, None)
-    incentive = IncentiveNet(
-        core.obs_dim,
-        core.n_actions,
-        core.n_agents,
-        a.incentive_hidden,
-        h["r_max"],
-        shape,
-        generators=gens,
-    ).to(device)
-    loss = LIOLoss(
+    return cls.build(
+        cfg,
+        core,
         policy,
-        incentive,
-        lookahead_lr=h["lr_actor"],
-        gamma=a.gamma,
-        entropy_coeff=h["entropy_coeff"],
-        cost_coeff=h["cost_coeff"],
         act_transforms=act_transforms,
         learn_transforms=learn_transforms,
-        lookahead_models_adversary=a.lookahead_models_adversary,
-        separate_givers=a.separate_givers,
-        lookahead_mode=cfg.resolved_lookahead_mode,
-        incentive_update=a.incentive_update,
-        outer_epsilon=a.outer_epsilon,
-        cost_units=a.cost_units,
+        hparams=h,
+        generators=gens,
+        device=device,
     )
-    loss.diagnostics = False
-    updater = IncentiveUpdater(
-        loss, lr_incentive=h["lr_incentive"], lr_cost=h["lr_cost"], adam_eps_style=a.adam_eps_style
-    )
-    return Learner(core, policy, incentive, act_transforms, learn_transforms, loss, updater)
 
 
 def build_callbacks(cfg: TrainConfig, extra: Sequence[Callback] = ()) -> list[Callback]:

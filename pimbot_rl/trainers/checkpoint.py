@@ -22,8 +22,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import torch
-
 from pimbot_rl.config.schema import TrainConfig
 from pimbot_rl.trainers import io as rio
 
@@ -53,15 +51,7 @@ def trainer_state(trainer: Trainer) -> dict[str, Any]:
     return {
         "config": trainer.cfg.to_dict(),
         "episode": trainer.episode,
-        "policy": [p.detach().clone() for p in trainer.policy.parameter_list()],
-        "incentive": []
-        if trainer.incentive is None
-        else [p.detach().clone() for p in trainer.incentive.parameter_list()],
-        **(
-            {"opt_incentive": None, "opt_cost": None}
-            if trainer.updater is None
-            else trainer.updater.state_dict()
-        ),
+        **trainer.learner.state_dict(),
         "streams": trainer.streams.state_dict(),
         "eval_streams": trainer.eval_streams.state_dict(),
         "generator": trainer.generator.get_state(),
@@ -147,9 +137,7 @@ def _restore(trainer: Trainer, state: dict[str, Any], source: str) -> None:
             f"{source} was written by a different configuration; refusing to resume "
             "(only episodes, eval/checkpoint periods, loggers and progress may change)"
         )
-    _load_parameters(trainer, state, source)
-    if trainer.updater is not None:
-        trainer.updater.load_state_dict(state)
+    trainer.learner.load_state_dict(state, source)
     trainer.streams.load_state_dict(state["streams"])
     trainer.eval_streams.load_state_dict(state["eval_streams"])
     trainer.generator.set_state(state["generator"])
@@ -171,28 +159,11 @@ def _restore_weights(trainer: Trainer, state: dict[str, Any], source: str, trans
     ]
     if diff:
         raise rio.CheckpointError(f"{source} holds the weights of another model: {'; '.join(diff)}")
-    _load_parameters(trainer, state, source)
+    trainer.learner.load_parameters(state, source)
     if transforms:
         _load_transforms(trainer, state, source)
     trainer.episode = int(state["episode"])
     return saved
-
-
-def _load_parameters(trainer: Trainer, state: dict[str, Any], source: str) -> None:
-    with torch.no_grad():
-        for name, params in (
-            ("policy", trainer.policy.parameter_list()),
-            ("incentive", [] if trainer.incentive is None else trainer.incentive.parameter_list()),
-        ):
-            saved_params = state[name]
-            if len(saved_params) != len(params) or any(
-                not isinstance(s, torch.Tensor) or s.shape != p.shape for s, p in zip(saved_params, params)
-            ):
-                raise rio.CheckpointError(f"{source}: {name} parameters do not match this model")
-            if not all(bool(torch.isfinite(s).all()) for s in saved_params):
-                raise rio.CheckpointError(f"{source}: {name} parameters are not finite (NaN/inf)")
-            for p, s in zip(params, saved_params):
-                p.copy_(s)
 
 
 def _load_transforms(trainer: Trainer, state: dict[str, Any], source: str) -> None:

@@ -86,12 +86,9 @@ def nonfinite_losses(losses: dict[str, torch.Tensor]) -> list[str]:
 def nonfinite_state(trainer: Trainer) -> list[str]:
     """Which of the parameters and optimiser states are NaN/inf (``["policy parameters", ...]``)."""
     bad = []
-    if not all(bool(torch.isfinite(p).all()) for p in trainer.policy.parameter_list()):
-        bad.append("policy parameters")
-    if trainer.incentive is not None and not all(
-        bool(torch.isfinite(p).all()) for p in trainer.incentive.parameter_list()
-    ):
-        bad.append("incentive parameters")
+    for name, net in trainer.learner.networks():
+        if net is not None and not all(bool(torch.isfinite(p).all()) for p in net.parameter_list()):
+            bad.append(f"{name} parameters")
     for name, opt in _optimizers(trainer):
         if not all(
             bool(torch.isfinite(v).all())
@@ -134,14 +131,12 @@ def _rollout_values(trainer: Trainer) -> list[tuple[str, torch.Tensor]]:
 
 
 def _optimizers(trainer: Trainer) -> list[tuple[str, torch.optim.Optimizer]]:
-    return [] if trainer.updater is None else trainer.updater.optimizers()
+    return trainer.learner.optimizers()
 
 
 def _tensors_by_seed(trainer: Trainer) -> list[torch.Tensor]:
     """Parameters and Adam moments, each with the seed dim first."""
-    out = [p.detach() for p in trainer.policy.parameter_list()]
-    if trainer.incentive is not None:
-        out += [p.detach() for p in trainer.incentive.parameter_list()]
+    out = [p.detach() for p in trainer.learner.parameters()]
     for _, opt in _optimizers(trainer):
         for st in opt.state.values():
             out += [v for k, v in st.items() if k != "step" and isinstance(v, torch.Tensor)]

@@ -72,9 +72,6 @@ from pimbot_rl.transforms.groups import RowGroup
 
 log = logging.getLogger("pimbot_rl")
 
-#: the checkpoint entries whose tensors have the seed (row) dim first
-_ROW_ENTRIES = ("policy", "incentive", "opt_incentive", "opt_cost")
-
 #: the fields in which the jobs of one pack may differ (besides the run-only fields and
 #: :data:`PACKED_ALGORITHM_FIELDS`)
 PACKED_FIELDS = ("manipulation", "defence", "adversary", "seed", "n_seeds", "seeds")
@@ -299,18 +296,12 @@ class PackedTrainer(Trainer):
     # -------------------------------------------------------------- state
     def job_state(self, job: PackedJob) -> dict[str, Any]:
         """``job``'s checkpoint: the rows of every tensor, in the layout of the job run alone."""
-        full = checkpoint_api.trainer_state(self)
         rows = job.rows
-        if self.updater is None:
-            optimizers: dict[str, Any] = {"opt_incentive": None, "opt_cost": None}
-        else:  # (a job with cost_coeff 0 has no cost optimiser alone: its rows of the pack's never move)
-            optimizers = self.updater.state_dict(rows, cost=job.cfg.algorithm.cost_coeff > 0)
         return {
             "config": job.cfg.to_dict(),
             "episode": self.episode,
-            "policy": [p[rows].clone() for p in full["policy"]],
-            "incentive": [p[rows].clone() for p in full["incentive"]],
-            **optimizers,
+            # (a job with cost_coeff 0 has no cost optimiser alone: its rows of the pack's never move)
+            **self.learner.row_state(rows, cost=job.cfg.algorithm.cost_coeff > 0),
             "streams": {"seeds": list(job.seeds), "counter": self.streams.counter},
             "eval_streams": {
                 "seeds": [s ^ EVAL_SALT for s in job.seeds],
@@ -336,8 +327,8 @@ class PackedTrainer(Trainer):
                 + ", ".join(f"{d}: {'fresh' if e is None else e}" for d, e in episodes.items()),
                 {d: (e or 0) for d, e in episodes.items()},
             )
-        states = self._with_cost_states(states)
-        merged = {k: _concat_rows([s[k] for s in states]) for k in _ROW_ENTRIES}
+        states = self.learner.fill_row_states(states, [j.n_seeds for j in self.jobs])
+        merged = {k: _concat_rows([s[k] for s in states]) for k in self.learner.row_entries}
         merged["episode"] = states[0]["episode"]
         merged["config"] = self.cfg.to_dict()
         merged["streams"] = {"seeds": list(self.seeds), "counter": int(states[0]["streams"]["counter"])}
@@ -365,23 +356,6 @@ class PackedTrainer(Trainer):
             job.last_checkpoint_episode = self.episode
             job.resume_state = None
         self.last_checkpoint_episode = self.episode
-
-    def _with_cost_states(self, states: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        """``states`` where a job without a cost optimiser (cost_coeff 0) gets zero moments in the pack's.
-
-        Its rows of the pack's cost optimisers get zero gradients, so their moments are zero
-        whatever the step count (which all jobs at one episode share).
-        """
-        if self.updater is None or not self.updater.opt_cost:
-            return states
-        has = [bool(s.get("opt_cost")) for s in states]
-        if all(has) or not any(has):
-            return states
-        template = states[has.index(True)]["opt_cost"]
-        return [
-            s if ok else {**s, "opt_cost": _zero_rows(template, job.n_seeds)}
-            for s, ok, job in zip(states, has, self.jobs)
-        ]
 
     def save_checkpoint(self) -> Path:
         """Write every job's ``checkpoint.pt`` (its rows) as one unit; a non-finite state is never written.
@@ -541,17 +515,6 @@ class PackedTrainer(Trainer):
         self._final_metrics = {k: v.tolist() for k, v in metrics.items()}
         self.last_eval = {k: float(v.float().mean()) for k, v in metrics.items()}
         self._fire("on_evaluation_end", metrics, rows)
-
-
-def _zero_rows(obj: Any, n: int) -> Any:
-    """``obj`` (nested dicts/lists of an optimiser state) with every tensor of dim >= 1 as ``n`` zero rows."""
-    if isinstance(obj, torch.Tensor):
-        return obj.new_zeros((n, *obj.shape[1:])) if obj.dim() >= 1 else obj.clone()
-    if isinstance(obj, dict):
-        return {k: _zero_rows(v, n) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_zero_rows(v, n) for v in obj)
-    return obj
 
 
 def _concat_rows(states: Sequence[Any]) -> Any:

@@ -68,7 +68,7 @@ def epsilon_at(episode: int, start: float, end: float, div: int) -> float:
 
 
 class Trainer:
-    """Trains ``n_seeds`` independent LIO (or PG) runs of one configuration in one process.
+    """Trains ``n_seeds`` independent runs of one configuration (and learner) in one process.
 
     Args:
         cfg: a :class:`~pimbot_rl.config.schema.TrainConfig` (validated here).
@@ -116,12 +116,16 @@ class Trainer:
         self.hparams = row_hyperparameters(algorithms, self.device)
         #: every row's ε schedule (start, end, div)
         self._epsilon_schedules = [(a.epsilon_start, a.epsilon_end, a.epsilon_div) for a in algorithms]
-        parts = build_learner(cfg, self.device, seeds=self.seeds, transforms=transforms, hparams=self.hparams)
-        self.core, self.policy, self.incentive = parts.core, parts.policy, parts.incentive
-        self.act_transforms, self.learn_transforms = parts.act_transforms, parts.learn_transforms
-        self.loss, self.updater = parts.loss, parts.updater
+        #: the learner plug-in (:mod:`pimbot_rl.learners`): networks, loss, optimisers, its iteration
+        self.learner = build_learner(
+            cfg, self.device, seeds=self.seeds, transforms=transforms, hparams=self.hparams
+        )
+        self.core = self.learner.core
+        self.act_transforms, self.learn_transforms = (
+            self.learner.act_transforms,
+            self.learner.learn_transforms,
+        )
         self.n_agents = self.core.n_agents
-        self.is_lio = cfg.algorithm.name == "lio"
         #: every transform, act-time then learn-time (the order of their checkpointed states)
         self.transforms = [*self.act_transforms, *self.learn_transforms]
         self.callbacks = build_callbacks(cfg, callbacks)
@@ -149,6 +153,26 @@ class Trainer:
         self.columns = metric_columns(self.game, self.n_agents, extras)
 
     # --------------------------------------------------------------- state
+    @property
+    def policy(self):
+        """The learner's policy (every learner acts with one; one set of parameters per seed)."""
+        return self.learner.policy
+
+    @property
+    def incentive(self):
+        """The learner's incentive network, ``None`` for a learner that gives no incentives."""
+        return self.learner.incentive
+
+    @property
+    def loss(self):
+        """The learner's loss module."""
+        return self.learner.loss
+
+    @property
+    def updater(self):
+        """The learner's incentive optimisers (LIO), else ``None``."""
+        return getattr(self.learner, "updater", None)
+
     def epsilon(self) -> float | torch.Tensor:
         """The exploration ε at the current episode (the config's linear decay, :func:`epsilon_at`).
 
@@ -231,7 +255,11 @@ class Trainer:
         )
 
     def iteration(self) -> dict[str, torch.Tensor]:
-        """One LIO (or PG) iteration for every seed; returns the loss tensors."""
+        """One iteration of the learner for every seed; returns the loss tensors.
+
+        The loop collects τ with the learner's networks and hands it to
+        :meth:`~pimbot_rl.learners.Learner.update`, with a way to collect more (LIO's τ̂ with θ̂).
+        """
         eps = self.epsilon()
         self.policy.set_epsilon(eps)
         batch = (self.n_seeds, self.cfg.episodes_per_iter)
@@ -241,19 +269,11 @@ class Trainer:
         self.last_rollout = tau
         for t in self.learn_transforms:
             t.update(tau)  # online statistics of the defences (what was actually sent)
-        if not self.is_lio:
-            theta = self.policy.parameter_list()
-            out = self.loss(tau)
-            grads = torch.autograd.grad(out["loss_actor"], theta)
-            with torch.no_grad():
-                for p, g in zip(theta, grads):
-                    p.sub_(R.scale_rows(self.hparams["lr_actor"], g))
-            return {"loss_actor": out["loss_actor"].detach()}
-        la = self.loss.lookahead(tau, differentiable=self.updater.needs_differentiable_lookahead)
-        tau_hat = self._rollout(batch, self.streams, eps, params=la.next_params, training=True)
-        losses = self.updater.step(tau, tau_hat, la)
-        self.loss.apply_update(la)
-        return {"loss_actor": -la.objective.detach().sum(), **losses}
+
+        def collect(params):
+            return self._rollout(batch, self.streams, eps, params=params, training=True)
+
+        return self.learner.update(tau, collect)
 
     @torch.no_grad()
     def evaluate(self) -> dict[str, torch.Tensor]:
