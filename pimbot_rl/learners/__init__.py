@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from pimbot_rl.learners.base import Collect, Learner
+from pimbot_rl.learners.base import Collect, Learner, LearnerParts
 from pimbot_rl.learners.lio import LIOLearner
 from pimbot_rl.learners.pg import PGLearner
 
@@ -27,4 +27,4 @@ def learner_class(name: str) -> type[Learner]:
         raise ValueError(f"unknown algorithm {name!r}; accepted: {', '.join(LEARNERS)}") from None
 
 
-__all__ = ["LEARNERS", "Collect", "LIOLearner", "Learner", "PGLearner", "learner_class"]
+__all__ = ["LEARNERS", "Collect", "LIOLearner", "Learner", "LearnerParts", "PGLearner", "learner_class"]

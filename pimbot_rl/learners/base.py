@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -26,6 +27,32 @@ from pimbot_rl.runfiles import CheckpointError
 #: what :meth:`Learner.update` is handed to collect another rollout: the policy parameters to
 #: act with (``None``: the learner's own), returning the recorded batch
 Collect = Callable[[Sequence[torch.Tensor] | None], TensorDictBase]
+
+
+@dataclass(frozen=True)
+class LearnerParts:
+    """What the trainer hands :meth:`Learner.build`: the run's config and what every learner shares.
+
+    Attributes:
+        cfg: the run's :class:`~pimbot_rl.config.schema.TrainConfig`.
+        core: the game core.
+        policy: the (per-row) policy, built by the trainer.
+        act_transforms: the act-time manipulations of the rollouts.
+        learn_transforms: the learn-time manipulations and defences of the loss.
+        hparams: the numeric hyperparameters as the rows take them (a float where they agree,
+            a per-row tensor where they differ).
+        generators: one generator per row, seeded with the row's seed, for its networks.
+        device: where the networks live.
+    """
+
+    cfg: Any
+    core: Any
+    policy: Any
+    act_transforms: Sequence
+    learn_transforms: Sequence
+    hparams: dict[str, Any]
+    generators: Sequence[torch.Generator]
+    device: torch.device
 
 
 class Learner(abc.ABC):
@@ -59,22 +86,9 @@ class Learner(abc.ABC):
     # ------------------------------------------------------------- building
     @classmethod
     @abc.abstractmethod
-    def build(
-        cls,
-        cfg,
-        core,
-        policy,
-        *,
-        act_transforms: Sequence,
-        learn_transforms: Sequence,
-        hparams: dict[str, Any],
-        generators: Sequence[torch.Generator],
-        device: torch.device,
-    ) -> Learner:
-        """The learner of ``cfg`` around its ``policy`` (built by the trainer: every learner acts with one).
+    def build(cls, parts: LearnerParts) -> Learner:
+        """The learner of ``parts.cfg`` around ``parts.policy`` (the trainer builds the policy: every learner acts with one).
 
-        ``hparams`` holds the numeric hyperparameters as the rows take them (a float where they
-        agree, a per-row tensor where they differ); ``generators`` seed each row's networks.
         Invalid settings raise :class:`~pimbot_rl.config.schema.ConfigError`.
         """
 

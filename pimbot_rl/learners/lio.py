@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDictBase
 
 from pimbot_rl.config.schema import ConfigError
-from pimbot_rl.learners.base import Collect, Learner
+from pimbot_rl.learners.base import Collect, Learner, LearnerParts
 from pimbot_rl.modules.lio import IncentiveNet
 from pimbot_rl.objectives.lio import LIOLoss
 from pimbot_rl.objectives.updates import IncentiveUpdater
@@ -38,20 +38,11 @@ class LIOLearner(Learner):
         self.updater: IncentiveUpdater = updater
 
     @classmethod
-    def build(
-        cls,
-        cfg,
-        core,
-        policy,
-        *,
-        act_transforms: Sequence,
-        learn_transforms: Sequence,
-        hparams: dict[str, Any],
-        generators: Sequence[torch.Generator],
-        device: torch.device,
-    ) -> LIOLearner:
+    def build(cls, parts: LearnerParts) -> LIOLearner:
         """The incentive networks, :class:`~pimbot_rl.objectives.LIOLoss` and its incentive Adams."""
-        a, h = cfg.algorithm, hparams
+        cfg, core, policy = parts.cfg, parts.core, parts.policy
+        act_transforms, learn_transforms = parts.act_transforms, parts.learn_transforms
+        a, h = cfg.algorithm, parts.hparams
         incentive = IncentiveNet(
             core.obs_dim,
             core.n_actions,
@@ -59,8 +50,8 @@ class LIOLearner(Learner):
             a.incentive_hidden,
             h["r_max"],
             tuple(policy.param_shape),
-            generators=list(generators),
-        ).to(device)
+            generators=list(parts.generators),
+        ).to(parts.device)
         try:
             loss = LIOLoss(
                 policy,

@@ -6,15 +6,12 @@ size ``lr_actor`` on its REINFORCE objective (docs/SCIENCE.md §3.11).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any
-
 import torch
 from tensordict import TensorDictBase
 
 from pimbot_rl import keys
 from pimbot_rl.config.schema import ConfigError
-from pimbot_rl.learners.base import Collect, Learner
+from pimbot_rl.learners.base import Collect, Learner, LearnerParts
 from pimbot_rl.modules import rows as R
 from pimbot_rl.objectives.pg import PGLoss
 
@@ -35,31 +32,22 @@ class PGLearner(Learner):
         self.lr_actor = lr_actor
 
     @classmethod
-    def build(
-        cls,
-        cfg,
-        core,
-        policy,
-        *,
-        act_transforms: Sequence,
-        learn_transforms: Sequence,
-        hparams: dict[str, Any],
-        generators: Sequence[torch.Generator],
-        device: torch.device,
-    ) -> PGLearner:
+    def build(cls, parts: LearnerParts) -> PGLearner:
         """:class:`~pimbot_rl.objectives.PGLoss`; an attack that trains an incentive function is refused."""
+        cfg, learn_transforms = parts.cfg, parts.learn_transforms
         if any(keys.OUTER_REWARD in tuple(getattr(t, "in_keys", ()) or ()) for t in learn_transforms):
             raise ConfigError(
                 f"manipulation={cfg.manipulation['name']}: it trains the adversary's incentive function, "
                 f"which algorithm={cfg.algorithm.name} does not have; use algorithm=lio or lio_reference"
             )
+        h = parts.hparams
         loss = PGLoss(
-            policy,
+            parts.policy,
             gamma=cfg.algorithm.gamma,
-            entropy_coeff=hparams["entropy_coeff"],
+            entropy_coeff=h["entropy_coeff"],
             learn_transforms=learn_transforms,
         )
-        return cls(core, policy, act_transforms, learn_transforms, loss, hparams["lr_actor"])
+        return cls(parts.core, parts.policy, parts.act_transforms, learn_transforms, loss, h["lr_actor"])
 
     @classmethod
     def iteration_cost(cls, cfg) -> tuple[float, float, float]:

@@ -22,7 +22,7 @@ import torch
 from pimbot_rl.config.schema import AlgorithmConfig, ConfigError, TrainConfig
 from pimbot_rl.envs import GameCore
 from pimbot_rl.envs.registry import make_core
-from pimbot_rl.learners import Learner, learner_class
+from pimbot_rl.learners import Learner, LearnerParts, learner_class
 from pimbot_rl.modules import rows as R
 from pimbot_rl.modules.lio import PolicyNet
 from pimbot_rl.trainers import limits
@@ -141,16 +141,7 @@ def build_learner(
         generators=gens,
     ).to(device)
     act_transforms, learn_transforms = build_run_transforms(cfg, core) if transforms is None else transforms
-    return cls.build(
-        cfg,
-        core,
-        policy,
-        act_transforms=act_transforms,
-        learn_transforms=learn_transforms,
-        hparams=h,
-        generators=gens,
-        device=device,
-    )
+    return cls.build(LearnerParts(cfg, core, policy, act_transforms, learn_transforms, h, gens, device))
 
 
 def build_callbacks(cfg: TrainConfig, extra: Sequence[Callback] = ()) -> list[Callback]:
